@@ -1,0 +1,175 @@
+"""Typed TOML configuration: every error names the file, the key and what was expected; unknown keys are errors.
+
+Sections are dataclasses; :func:`from_mapping` walks their type hints, so adding a field to a dataclass is all
+it takes to add a configuration key. Relative paths are resolved against the configuration file's folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+
+from daemon.board import Board, aruco_dictionary_names
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, located by file and dotted key."""
+
+    def __init__(self, file: str | Path, key: str, message: str) -> None:
+        self.file, self.key, self.message = str(file), key, message
+        super().__init__(f"{file}: {key or '<top level>'}: {message}")
+
+
+@dataclass(frozen=True)
+class ReplayCameraConfig:
+    """A recording played back as a camera."""
+
+    path: Path = Path("recording")
+    loop: bool = True
+    fps: float = 0.0
+    """Pacing in frames per second; 0 plays as fast as frames are read."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Which camera backend to use and its settings."""
+
+    backend: Literal["replay", "oak", "realsense"] = "replay"
+    replay: ReplayCameraConfig = field(default_factory=ReplayCameraConfig)
+
+
+@dataclass(frozen=True)
+class RoiConfig:
+    """The rectified bin image the detector sees."""
+
+    size_px: int = 300
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole binpick configuration file."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    board: Board = field(default_factory=Board)
+    roi: RoiConfig = field(default_factory=RoiConfig)
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML configuration file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(path, "", f"cannot read file ({e.strerror})") from e
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(path, "", f"not valid TOML: {e}") from e
+    config = from_mapping(Config, data, file=path, base_dir=path.parent)
+    _check_board(config.board, path)
+    if config.roi.size_px < 32:
+        raise ConfigError(path, "roi.size_px", f"expected an integer >= 32, got {config.roi.size_px}")
+    return config
+
+
+def _check_board(board: Board, file: Path) -> None:
+    if board.dictionary not in aruco_dictionary_names():
+        raise ConfigError(file, "board.dictionary", f"unknown ArUco dictionary {board.dictionary!r}")
+    if board.marker_size_mm <= 0:
+        raise ConfigError(file, "board.marker_size_mm", "expected a positive size in mm")
+    missing = [i for i in (0, 1, 2, 3) if i not in board.markers]
+    if missing:
+        raise ConfigError(file, "board.markers", f"markers {missing} missing; IDs 0..3 define the ROI")
+
+
+def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", base_dir: Path | None = None) -> T:
+    """Build dataclass ``cls`` from a parsed TOML/JSON mapping, checking keys and types."""
+    if not isinstance(data, dict):
+        raise ConfigError(file, key, f"expected a table, got {_kind(data)}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{key}.{unknown[0]}" if key else unknown[0]
+        raise ConfigError(file, where, f"unknown key (expected one of: {', '.join(sorted(fields))})")
+    values = {
+        name: _convert(hints[name], value, file=file, key=f"{key}.{name}" if key else name, base_dir=base_dir)
+        for name, value in data.items()
+    }
+    return cls(**values)
+
+
+def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path | None) -> Any:
+    origin, args = get_origin(tp), get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return from_mapping(tp, value, file=file, key=key, base_dir=base_dir)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _convert(inner[0], value, file=file, key=key, base_dir=base_dir)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(file, key, f"expected one of {', '.join(map(repr, args))}, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(file, key, f"expected true or false, got {_kind(value)}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(file, key, f"expected an integer, got {_kind(value)}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(file, key, f"expected a number, got {_kind(value)}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(file, key, f"expected a string, got {_kind(value)}")
+        return value
+    if tp is Path:
+        if not isinstance(value, str):
+            raise ConfigError(file, key, f"expected a path string, got {_kind(value)}")
+        p = Path(value).expanduser()
+        return p if p.is_absolute() or base_dir is None else (base_dir / p)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(file, key, f"expected an array of {len(args)}, got {_kind(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, file=file, key=f"{key}[{i}]", base_dir=base_dir)
+                         for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(file, key, f"expected an array of {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, file=file, key=f"{key}[{i}]", base_dir=base_dir)
+                     for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(file, key, f"expected an array, got {_kind(value)}")
+        return [_convert(args[0], v, file=file, key=f"{key}[{i}]", base_dir=base_dir) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(file, key, f"expected a table, got {_kind(value)}")
+        out = {}
+        for k, v in value.items():
+            if args[0] is int:
+                try:
+                    kk: Any = int(k)
+                except ValueError:
+                    raise ConfigError(file, f"{key}.{k}", "expected an integer key") from None
+            else:
+                kk = k
+            out[kk] = _convert(args[1], v, file=file, key=f"{key}.{k}", base_dir=base_dir)
+        return out
+    raise TypeError(f"config type {tp!r} at {key} is not supported")  # a programming error, not user input
+
+
+def _kind(value: Any) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "an array",
+            dict: "a table"}.get(type(value), type(value).__name__)

@@ -1,0 +1,128 @@
+"""ArUco marker detection and the ROI homography (paper Eq. 1–2), with float centres and a board-pose fallback.
+
+A marker hidden by the bin, a cable or the arm must not stop the cell: when fewer than four ROI markers are
+detected, the missing centres are predicted from the board pose that ``solvePnP`` fits to the visible corners.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from daemon.board import ROI_MARKER_IDS, Board
+
+
+def detector_parameters() -> cv2.aruco.DetectorParameters:
+    """Parameters tuned for small (~20 px) markers: sub-pixel corners, finer perspective removal."""
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    p.cornerRefinementWinSize = 3
+    p.perspectiveRemovePixelPerCell = 8
+    p.adaptiveThreshWinSizeMin = 3
+    p.adaptiveThreshWinSizeMax = 33
+    p.adaptiveThreshWinSizeStep = 6
+    p.minMarkerPerimeterRate = 0.02
+    return p
+
+
+class MarkerDetector:
+    """Finds the board's markers in a colour image."""
+
+    def __init__(self, board: Board) -> None:
+        self.board = board
+        self._detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters())
+
+    def detect(self, image: np.ndarray) -> dict[int, np.ndarray]:
+        """Marker id → (4, 2) float corners (TL, TR, BR, BL) for the board's markers found in ``image``."""
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        found: dict[int, np.ndarray] = {}
+        if ids is None:
+            return found
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            if int(i) in self.board.markers and int(i) not in found:
+                found[int(i)] = c.reshape(4, 2).astype(np.float64)
+        return found
+
+
+def marker_centres(corners: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Float centre of each marker (intersection of its diagonals; the mean would be biased by perspective)."""
+    return {i: _diagonal_intersection(c) for i, c in corners.items()}
+
+
+def _diagonal_intersection(c: np.ndarray) -> np.ndarray:
+    p, r = c[0], c[2] - c[0]
+    q, s = c[1], c[3] - c[1]
+    denom = r[0] * s[1] - r[1] * s[0]
+    if abs(denom) < 1e-12:
+        return c.mean(axis=0)
+    t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / denom
+    return p + t * r
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Board → camera transform: X_cam = R · X_board + t (mm), board z pointing into the table."""
+
+    R: np.ndarray
+    t: np.ndarray
+    reprojection_px: float
+
+
+def estimate_board_pose(corners: dict[int, np.ndarray], board: Board, K: np.ndarray,
+                        dist: np.ndarray | None = None) -> BoardPose | None:
+    """Fit the board pose to all visible marker corners (needs at least one marker); None if it fails."""
+    ids = [i for i in sorted(corners) if i in board.markers]
+    if not ids:
+        return None
+    obj = np.concatenate([np.c_[board.corners_mm(i), np.zeros(4)] for i in ids])
+    img = np.concatenate([corners[i] for i in ids])
+    dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+    flag = cv2.SOLVEPNP_IPPE if len(ids) == 1 else cv2.SOLVEPNP_ITERATIVE
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=flag)
+    if not ok:
+        return None
+    if len(ids) > 1:
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+    return BoardPose(cv2.Rodrigues(rvec)[0], tvec.ravel(), err)
+
+
+def project_board_points(pose: BoardPose, points_mm: np.ndarray, K: np.ndarray,
+                         dist: np.ndarray | None = None) -> np.ndarray:
+    """Image pixels of board points (N, 2) mm on the table plane, or (N, 3) with z (into the table)."""
+    pts = np.asarray(points_mm, dtype=np.float64)
+    if pts.shape[1] == 2:
+        pts = np.c_[pts, np.zeros(len(pts))]
+    rvec = cv2.Rodrigues(pose.R)[0]
+    dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+    proj, _ = cv2.projectPoints(pts, rvec, pose.t.reshape(3, 1), K, dist)
+    return proj.reshape(-1, 2)
+
+
+def roi_centres(corners: dict[int, np.ndarray], board: Board, K: np.ndarray,
+                dist: np.ndarray | None = None) -> np.ndarray | None:
+    """Image centres of markers 0..3 (4, 2): detected ones as measured, missing ones from the board pose."""
+    centres = marker_centres(corners)
+    if all(i in centres for i in ROI_MARKER_IDS):
+        return np.stack([centres[i] for i in ROI_MARKER_IDS])
+    pose = estimate_board_pose(corners, board, K, dist)
+    if pose is None:
+        return None
+    predicted = project_board_points(pose, board.roi_centres_mm(), K, dist)
+    return np.stack([centres.get(i, predicted[k]) for k, i in enumerate(ROI_MARKER_IDS)])
+
+
+def roi_homography(centres_px: np.ndarray, size_px: int) -> np.ndarray:
+    """Homography mapping image centres of markers 0, 1, 2, 3 to (0,0), (S,0), (0,S), (S,S)."""
+    s = float(size_px)
+    dst = np.array([[0, 0], [s, 0], [0, s], [s, s]], dtype=np.float64)
+    return cv2.getPerspectiveTransform(np.asarray(centres_px, np.float32), dst.astype(np.float32)).astype(np.float64)
+
+
+def warp_roi(image: np.ndarray, H: np.ndarray, size_px: int) -> np.ndarray:
+    """The ROI image: ``image`` warped by ``H`` to ``size_px`` × ``size_px`` (bilinear)."""
+    return cv2.warpPerspective(image, H, (size_px, size_px), flags=cv2.INTER_LINEAR)

@@ -1,0 +1,52 @@
+"""The ``binpick`` console script: one entry point, one subcommand per tool.
+
+Each subcommand lives in its own module exposing ``configure(parser)`` and ``main(args) -> int``; heavy
+imports (PyTorch for training) stay inside those modules' functions so the runtime never loads them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "config": ("tools.config_cmd", "check a configuration file"),
+    "dataset": ("tools.dataset_cmd", "validate and summarise a recording, or warp it into a .rbox ROI set"),
+    "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),
+    "import": ("tools.labels.import_cmd", "convert roLabelImg / DOTA annotations into a .rbox image set"),
+    "demo": ("tools.demo", "generate a small scene set and show a preview (the README's run command)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser with every subcommand configured."""
+    parser = argparse.ArgumentParser(prog="binpick", description="Edge appliance for robotic bin-picking.")
+    parser.add_argument("--version", action="version", version=f"binpick {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module, help_text) in COMMANDS.items():
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip().splitlines()[0])
+        mod.configure(p)
+        p.set_defaults(_main=mod.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the subcommand; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._main(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _version() -> str:
+    from daemon import __version__
+
+    return __version__
+
+
+if __name__ == "__main__":
+    sys.exit(main())
