@@ -64,9 +64,11 @@ def load_config(path: str | Path) -> Config:
     """Read and validate a TOML configuration file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(path, "", f"cannot read file ({e.strerror})") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(path, "", f"not valid TOML: not UTF-8 text (byte {e.start})") from e
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -102,7 +104,20 @@ def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", ba
         name: _convert(hints[name], value, file=file, key=f"{key}.{name}" if key else name, base_dir=base_dir)
         for name, value in data.items()
     }
-    return cls(**values)
+    obj = cls(**values)
+    if base_dir is not None:  # defaults of omitted keys are relative to the configuration file too
+        rebased = {name: _rebase_paths(getattr(obj, name), base_dir) for name in fields if name not in data}
+        obj = dataclasses.replace(obj, **rebased)  # type: ignore[type-var]
+    return obj
+
+
+def _rebase_paths(value: Any, base_dir: Path) -> Any:
+    if isinstance(value, Path):
+        return value if value.is_absolute() else base_dir / value
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.replace(value, **{f.name: _rebase_paths(getattr(value, f.name), base_dir)  # type: ignore[type-var]
+                                             for f in dataclasses.fields(value) if f.init})
+    return value
 
 
 def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path | None) -> Any:

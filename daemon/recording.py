@@ -252,6 +252,13 @@ class RecordingWriter:
         (self.root / "frames").mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.root / "recording.json", info.to_json())
 
+    @classmethod
+    def existing(cls, root: str | Path, info: RecordingInfo) -> RecordingWriter:
+        """A writer adding frames to a recording whose recording.json is already written (parallel writers)."""
+        writer = cls.__new__(cls)
+        writer.root, writer.info = Path(root), info
+        return writer
+
     def write(self, index: int, color: np.ndarray, depth: np.ndarray, *, timestamp_s: float,
               K: np.ndarray | None = None, objects: list[GroundTruthObject] | None = None,
               extra: dict[str, Any] | None = None) -> None:

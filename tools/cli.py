@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Collection
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("tools.config_cmd", "check a configuration file"),
@@ -19,12 +20,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser with every subcommand configured."""
+def build_parser(configure: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only the subcommands in ``configure`` (all if None) import their module.
+
+    Every subcommand is listed either way, so ``binpick --help`` imports nothing and one subcommand whose
+    module fails to import does not break the others.
+    """
     parser = argparse.ArgumentParser(prog="binpick", description="Edge appliance for robotic bin-picking.")
     parser.add_argument("--version", action="version", version=f"binpick {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
+        if configure is not None and name not in configure:
+            sub.add_parser(name, help=help_text, description=help_text)
+            continue
         mod = importlib.import_module(module)
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip().splitlines()[0])
         mod.configure(p)
@@ -34,7 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the subcommand; returns the process exit code."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)  # top-level options take no value
+    args = build_parser(configure=[chosen] if chosen in COMMANDS else []).parse_args(argv)
     try:
         return int(args._main(args) or 0)
     except KeyboardInterrupt:

@@ -27,6 +27,14 @@ class ReplayFaults:
     missing_depth_every: int | None = None
     """Deliver every n-th frame with an all-zero (invalid) depth image."""
 
+    def __post_init__(self) -> None:
+        for name in ("disconnect_after", "drop_every", "missing_depth_every"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+                raise ValueError(f"ReplayFaults.{name}: expected None or an integer >= 0, got {v!r}")
+        if self.drop_every == 1:  # would drop every frame: read() would never return
+            raise ValueError("ReplayFaults.drop_every: 1 would drop every frame; use 2 or more (0/None: off)")
+
 
 class ReplayCamera(Camera):
     """Plays ``recording`` frame by frame; frames are timestamped with the wall clock of delivery."""

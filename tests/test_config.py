@@ -1,0 +1,309 @@
+"""daemon.config (typed TOML, errors naming file + dotted key + expectation) and ``binpick config check``."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import tomllib
+from pathlib import Path
+from typing import get_type_hints
+
+import pytest
+
+from daemon.board import Board
+from daemon.config import CameraConfig, Config, ConfigError, ReplayCameraConfig, RoiConfig, load_config
+from tools.cli import main as cli_main
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "config" / "example.toml"
+
+VALID = """
+[camera]
+backend = "replay"
+[camera.replay]
+path = "recs/cell1"
+loop = false
+fps = 15
+[board]
+dictionary = "DICT_4X4_50"
+marker_size_mm = 40
+[board.markers]
+0 = [0, 0]
+1 = [600.5, 0]
+2 = [0, 590]
+3 = [600.5, 590]
+7 = [300, -20]
+[roi]
+size_px = 256
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "binpick.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def config_error(tmp_path: Path, text: str) -> tuple[Path, ConfigError]:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    return path, info.value
+
+
+# --- valid files -----------------------------------------------------------------------------------------------
+
+def test_valid_file_loads_into_typed_objects(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, VALID))
+    assert config == Config(
+        camera=CameraConfig(backend="replay",
+                            replay=ReplayCameraConfig(path=tmp_path / "recs/cell1", loop=False, fps=15.0)),
+        board=Board(dictionary="DICT_4X4_50", marker_size_mm=40.0,
+                    markers={0: (0.0, 0.0), 1: (600.5, 0.0), 2: (0.0, 590.0), 3: (600.5, 590.0), 7: (300.0, -20.0)}),
+        roi=RoiConfig(size_px=256),
+    )
+    assert isinstance(config.camera.replay.fps, float)  # an integer in TOML becomes the declared float
+    assert isinstance(config.board.marker_size_mm, float)
+    assert all(isinstance(k, int) for k in config.board.markers)
+    assert all(isinstance(v, tuple) and all(isinstance(c, float) for c in v) for v in config.board.markers.values())
+
+
+def test_empty_file_gives_defaults(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, ""))
+    assert config.camera == CameraConfig(replay=ReplayCameraConfig(path=tmp_path / "recording"))
+    assert config.board == Board()
+    assert config.roi == RoiConfig()
+
+
+@pytest.mark.parametrize("value", ["rec", "sub/rec", "./rec", "../elsewhere/rec"])
+def test_relative_paths_resolve_against_config_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                       value: str) -> None:
+    folder = tmp_path / "etc" / "binpick"
+    folder.mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)  # the working directory must not matter
+    config = load_config(write(folder, f'[camera.replay]\npath = "{value}"\n'))
+    assert config.camera.replay.path == folder / value
+
+
+def test_absolute_path_is_kept(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, '[camera.replay]\npath = "/srv/recording"\n'))
+    assert config.camera.replay.path == Path("/srv/recording")
+
+
+@pytest.mark.parametrize("text", ["", "[camera]\n", '[camera]\nbackend = "oak"\n', "[camera.replay]\nloop = false\n"])
+def test_default_path_also_resolves_against_config_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         text: str) -> None:
+    folder = tmp_path / "cfg"
+    folder.mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert load_config(write(folder, text)).camera.replay.path == folder / "recording"
+
+
+# --- the shipped example -----------------------------------------------------------------------------------------
+
+def _keys(cls: type, prefix: str = "") -> set[str]:
+    """Every dotted key of a config dataclass; dict-valued fields count as one key."""
+    out = set()
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out |= _keys(tp, f"{key}.")
+        else:
+            out.add(key)
+    return out
+
+
+def _flatten(data: dict, prefix: str = "", stop: frozenset[str] = frozenset({"board.markers"})) -> set[str]:
+    out = set()
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and key not in stop:
+            out |= _flatten(v, f"{key}.", stop)
+        else:
+            out.add(key)
+    return out
+
+
+def test_example_states_every_key() -> None:
+    data = tomllib.loads(EXAMPLE.read_text())
+    assert _flatten(data) == _keys(Config)
+
+
+def test_example_loads_and_equals_defaults(tmp_path: Path) -> None:
+    config = load_config(EXAMPLE)
+    assert config.camera.replay.path == EXAMPLE.parent / "recording"
+    # Defaults are what an empty file in the same folder gives (paths relative to that folder).
+    shutil.copy(EXAMPLE, tmp_path / "example.toml")
+    assert load_config(tmp_path / "example.toml") == load_config(write(tmp_path, "", "empty.toml"))
+    # And, path aside, the dataclass defaults themselves.
+    assert dataclasses.replace(config, camera=dataclasses.replace(
+        config.camera, replay=dataclasses.replace(config.camera.replay, path=Path("recording")))) == Config()
+
+
+def test_example_every_key_is_commented() -> None:
+    lines = EXAMPLE.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if "=" in line and not line.lstrip().startswith("#"):
+            prev = lines[i - 1].strip()
+            assert prev.startswith("#") or "=" in prev, f"example.toml line {i + 1} has no comment above: {line}"
+
+
+# --- errors: every one names the file, the dotted key and what was expected -----------------------------------
+
+@pytest.mark.parametrize(("text", "key", "expected"), [
+    ('[camera.replay]\nfps = "5"\n', "camera.replay.fps", "expected a number, got a string"),
+    ("[roi]\nsize_px = 300.0\n", "roi.size_px", "expected an integer, got a number"),
+    ("[roi]\nsize_px = true\n", "roi.size_px", "expected an integer, got a boolean"),
+    ("[camera.replay]\nloop = 1\n", "camera.replay.loop", "expected true or false, got an integer"),
+    ('[camera.replay]\nloop = "yes"\n', "camera.replay.loop", "expected true or false, got a string"),
+    ("[camera.replay]\nfps = true\n", "camera.replay.fps", "expected a number, got a boolean"),
+    ("[board]\nmarker_size_mm = false\n", "board.marker_size_mm", "expected a number, got a boolean"),
+    ("[camera.replay]\npath = 3\n", "camera.replay.path", "expected a path string, got an integer"),
+    ("[board]\ndictionary = 4\n", "board.dictionary", "expected a string, got an integer"),
+    ('camera = "replay"\n', "camera", "expected a table, got a string"),
+    ("[board]\nmarkers = [1, 2]\n", "board.markers", "expected a table, got an array"),
+])
+def test_wrong_type(tmp_path: Path, text: str, key: str, expected: str) -> None:
+    path, e = config_error(tmp_path, text)
+    assert (e.file, e.key) == (str(path), key)
+    assert expected in e.message
+    assert str(e) == f"{path}: {key}: {e.message}"
+
+
+@pytest.mark.parametrize(("text", "key", "listing"), [
+    ("colour = 1\n", "colour", "board, camera, roi"),
+    ("[camera]\nbackends = 'oak'\n", "camera.backends", "backend, replay"),
+    ("[camera.replay]\nspeed = 2\n", "camera.replay.speed", "fps, loop, path"),
+    ("[roi]\nsize = 300\n", "roi.size", "size_px"),
+])
+def test_unknown_key(tmp_path: Path, text: str, key: str, listing: str) -> None:
+    path, e = config_error(tmp_path, text)
+    assert (e.file, e.key) == (str(path), key)
+    assert "unknown key" in e.message and listing in e.message
+
+
+def test_unknown_literal_value(tmp_path: Path) -> None:
+    path, e = config_error(tmp_path, '[camera]\nbackend = "foo"\n')
+    assert (e.file, e.key) == (str(path), "camera.backend")
+    assert "'replay', 'oak', 'realsense'" in e.message and "'foo'" in e.message
+
+
+@pytest.mark.parametrize(("value", "key", "expected"), [
+    ("[1.0]", "board.markers.2", "expected an array of 2 values, got 1"),
+    ("[1.0, 2.0, 3.0]", "board.markers.2", "expected an array of 2 values, got 3"),
+    ('"0,550"', "board.markers.2", "expected an array of 2, got a string"),
+    ('[0, "550"]', "board.markers.2[1]", "expected a number, got a string"),
+])
+def test_bad_marker_centre(tmp_path: Path, value: str, key: str, expected: str) -> None:
+    text = f"[board.markers]\n0 = [0, 0]\n1 = [550, 0]\n2 = {value}\n3 = [550, 550]\n"
+    path, e = config_error(tmp_path, text)
+    assert (e.file, e.key) == (str(path), key)
+    assert expected in e.message
+
+
+def test_marker_id_not_an_integer(tmp_path: Path) -> None:
+    path, e = config_error(tmp_path, "[board.markers]\nzero = [0, 0]\n")
+    assert (e.file, e.key) == (str(path), "board.markers.zero")
+    assert "expected an integer key" in e.message
+
+
+def test_unknown_aruco_dictionary(tmp_path: Path) -> None:
+    path, e = config_error(tmp_path, '[board]\ndictionary = "DICT_9X9_1"\n')
+    assert (e.file, e.key) == (str(path), "board.dictionary")
+    assert "unknown ArUco dictionary 'DICT_9X9_1'" in e.message
+
+
+def test_missing_marker_ids(tmp_path: Path) -> None:
+    path, e = config_error(tmp_path, "[board.markers]\n0 = [0, 0]\n2 = [0, 550]\n5 = [9, 9]\n")
+    assert (e.file, e.key) == (str(path), "board.markers")
+    assert "[1, 3] missing" in e.message and "0..3" in e.message
+
+
+@pytest.mark.parametrize(("text", "key", "expected"), [
+    ("[board]\nmarker_size_mm = 0\n", "board.marker_size_mm", "positive"),
+    ("[board]\nmarker_size_mm = -48\n", "board.marker_size_mm", "positive"),
+    ("[roi]\nsize_px = 16\n", "roi.size_px", "expected an integer >= 32, got 16"),
+])
+def test_out_of_range(tmp_path: Path, text: str, key: str, expected: str) -> None:
+    path, e = config_error(tmp_path, text)
+    assert (e.file, e.key) == (str(path), key)
+    assert expected in e.message
+
+
+@pytest.mark.parametrize("text", ["[camera\nbackend = 'replay'\n", "roi.size_px = \n", "a = 1\na = 2\n"])
+def test_toml_syntax_error(tmp_path: Path, text: str) -> None:
+    path, e = config_error(tmp_path, text)
+    assert (e.file, e.key) == (str(path), "")
+    assert e.message.startswith("not valid TOML")
+    assert "line" in e.message  # tomllib says where
+    assert str(e).startswith(f"{path}: <top level>: ")
+
+
+def test_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("# Größe\n".encode("latin-1"))
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.file == str(path) and "not UTF-8" in info.value.message
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.file == str(path)
+    assert "cannot read file (No such file or directory)" in info.value.message
+
+
+def test_unreadable_file(tmp_path: Path) -> None:
+    path = tmp_path / "a-folder.toml"  # a folder: unreadable even as root, where chmod 000 is not
+    path.mkdir()
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.file == str(path)
+    assert "cannot read file (Is a directory)" in info.value.message
+
+
+# --- binpick config check -----------------------------------------------------------------------------------------
+
+def test_check_valid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "recs" / "cell1").mkdir(parents=True)
+    path = write(tmp_path, VALID)
+    assert cli_main(["config", "check", str(path)]) == 0
+    out, err = capsys.readouterr()
+    assert err == ""
+    assert f"{path}: OK" in out
+    assert f"camera: replay of {tmp_path / 'recs/cell1'}, once, 15 fps" in out
+    assert "board: DICT_4X4_50, markers 40 mm" in out
+    assert "0: (0, 0), 1: (600.5, 0), 2: (0, 590), 3: (600.5, 590), 7: (300, -20)" in out
+    assert "roi: 256 x 256 px" in out
+
+
+def test_check_example(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["config", "check", str(EXAMPLE)]) == 0
+    out = capsys.readouterr().out
+    assert "camera: replay of" in out and "(folder not found)" in out and "looping, unpaced" in out
+    assert "DICT_ARUCO_ORIGINAL, markers 48 mm" in out and "roi: 300 x 300 px" in out
+
+
+def test_check_other_backend(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["config", "check", str(write(tmp_path, '[camera]\nbackend = "oak"\n'))]) == 0
+    assert "camera: oak" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("text", ['[camera]\nbackend = "foo"\n', "[camera\n", None])
+def test_check_invalid_or_missing(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str | None) -> None:
+    path = write(tmp_path, text) if text is not None else tmp_path / "missing.toml"
+    assert cli_main(["config", "check", str(path)]) == 1
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"error: {path}: ")
+
+
+def test_check_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli_main(["config", "check"])
+    assert info.value.code == 2
+    assert "FILE" in capsys.readouterr().err

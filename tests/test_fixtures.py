@@ -1,0 +1,28 @@
+"""The shared fixtures in conftest.py: absent real data or tools skip locally and fail under CI=true."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import pytest
+from conftest import real_recording  # tests/ is on sys.path (pytest rootdir-relative imports)
+
+
+@pytest.mark.parametrize(("ci", "outcome"), [("true", pytest.fail.Exception), ("", pytest.skip.Exception),
+                                              ("false", pytest.skip.Exception), ("TRUE", pytest.fail.Exception)])
+def test_absent_real_recording(monkeypatch: pytest.MonkeyPatch, ci: str, outcome: type[BaseException]) -> None:
+    monkeypatch.setenv("CI", ci)
+    with pytest.raises(outcome, match="no-such-scene"):
+        real_recording("no-such-scene")
+
+
+@pytest.mark.parametrize(("ci", "outcome"), [("true", pytest.fail.Exception), ("", pytest.skip.Exception)])
+def test_absent_tool(monkeypatch: pytest.MonkeyPatch, require_tool: Callable[[str], str], ci: str,
+                     outcome: type[BaseException]) -> None:
+    monkeypatch.setenv("CI", ci)
+    with pytest.raises(outcome, match="binpick-no-such-tool"):
+        require_tool("binpick-no-such-tool")
+
+
+def test_present_tool(require_tool: Callable[[str], str]) -> None:
+    assert require_tool("sh").endswith("/sh")

@@ -1,0 +1,55 @@
+"""Check a configuration file: ``binpick config check FILE``.
+
+Exit codes: 0 the file is valid (a short summary goes to stdout); 1 the file cannot be used — missing,
+unreadable, not TOML, or a key with a wrong value — with one line naming the file and the dotted key on stderr;
+2 a command-line usage error (argparse).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from daemon.config import Config, ConfigError, load_config
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Add the ``config`` subcommands."""
+    parser.epilog = "exit codes: 0 valid, 1 missing/unreadable/invalid file (one line on stderr), 2 usage error"
+    sub = parser.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    check = sub.add_parser("check", help="load and validate a configuration file, print a summary",
+                           epilog=parser.epilog)
+    check.add_argument("file", type=Path, metavar="FILE", help="the TOML configuration file")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``config check``."""
+    try:
+        config = load_config(args.file)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"{args.file}: OK")
+    for line in summary(config):
+        print(f"  {line}")
+    return 0
+
+
+def summary(config: Config) -> list[str]:
+    """A few human-readable lines describing what ``config`` sets up."""
+    cam = config.camera
+    if cam.backend == "replay":
+        r = cam.replay
+        pacing = f"{r.fps:g} fps" if r.fps > 0 else "unpaced"
+        found = "" if r.path.is_dir() else " (folder not found)"
+        camera = f"camera: replay of {r.path}{found}, {'looping' if r.loop else 'once'}, {pacing}"
+    else:
+        camera = f"camera: {cam.backend} (first device found)"
+    b = config.board
+    centres = ", ".join(f"{i}: ({x:g}, {y:g})" for i, (x, y) in sorted(b.markers.items()))
+    return [
+        camera,
+        f"board: {b.dictionary}, markers {b.marker_size_mm:g} mm, centres (mm) {centres}",
+        f"roi: {config.roi.size_px} x {config.roi.size_px} px",
+    ]
