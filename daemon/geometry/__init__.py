@@ -1,0 +1,1 @@
+"""Pure, vectorised NumPy geometry of rotated boxes in the FORMATS.md convention (no OpenCV, no state)."""

@@ -1,0 +1,156 @@
+"""``binpick dataset check|roi``: validate and summarise a recording, or warp its frames into a .rbox ROI set.
+
+``check`` reads every frame (images included) through ``daemon.recording`` and also checks the ground-truth
+rbox convention (FORMATS.md §1: length >= width > 0, angle in [0, 180)); the first problem is one error line
+naming the file, and exit code 1. ``roi`` finds the markers of each frame, predicting hidden ones from the
+board pose (``daemon.markers.roi_centres``), warps the colour image to the S × S ROI and writes it with the
+frame's ground-truth rboxes (already in ROI pixels, scaled when S differs from the recording's ``roi.size_px``).
+Frames whose markers cannot be resolved, or that have no ground truth, are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from daemon.board import ROI_MARKER_IDS
+from daemon.markers import MarkerDetector, roi_centres, roi_homography, warp_roi
+from daemon.recording import Recording, RecordingError
+from tools.labels.annotation import LabelError
+from tools.labels.import_cmd import add_classes_option
+from tools.labels.rbox_set import RboxSetWriter, class_ids
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``binpick dataset``: the ``check`` and ``roi`` actions."""
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    check = actions.add_parser("check", help="validate a recording (reads every frame) and print a summary",
+                               description="Validate a recording and print a summary; exit 1 on any problem.")
+    check.add_argument("dir", type=Path, metavar="DIR", help="recording directory")
+    check.add_argument("--json", action="store_true", help="print the summary as JSON instead of text")
+    check.set_defaults(_action=_run_check)
+    roi = actions.add_parser("roi", help="warp every frame into a ROI image and write a .rbox set",
+                             description="Warp each frame into its ROI and write a .rbox set with the ground truth.")
+    roi.add_argument("dir", type=Path, metavar="DIR", help="recording directory with ground truth")
+    roi.add_argument("--out", type=Path, required=True, metavar="SET", help="output .rbox set (new or empty folder)")
+    roi.add_argument("--size", type=_roi_size, metavar="S", help="ROI side in pixels (default: the recording's)")
+    add_classes_option(roi)
+    roi.set_defaults(_action=_run_roi)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the chosen action; any problem is one ``error:`` line on stderr and exit code 1."""
+    try:
+        return args._action(args)
+    except (RecordingError, LabelError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def summarise(rec: Recording) -> dict[str, Any]:
+    """Read every frame of ``rec`` and return the summary ``check`` prints; raises :class:`RecordingError`."""
+    if not len(rec):
+        raise RecordingError(rec.root / "frames", "no frames (no NNNNNN.json)")
+    with_gt = objects = difficult = valid = pixels = 0
+    for frame in tqdm(rec, total=len(rec), desc="check", unit="frame", disable=None):
+        valid += int(np.count_nonzero(frame.depth))
+        pixels += frame.depth.size
+        if frame.objects is None:
+            continue
+        with_gt += 1
+        objects += len(frame.objects)
+        difficult += sum(o.difficult for o in frame.objects)
+        for k, o in enumerate(frame.objects):
+            _, _, length, width, angle = o.rbox
+            if not (length >= width > 0 and 0.0 <= angle < 180.0):
+                raise RecordingError(rec.frame_path(frame.index, "json"),
+                                     f"objects[{k}].rbox {list(o.rbox)}: expected length >= width > 0 and "
+                                     "angle_deg in [0, 180) (FORMATS.md §1)")
+    cam = rec.info.camera
+    return {
+        "recording": str(rec.root),
+        "source": rec.info.source,
+        "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "depth_unit_mm": cam.depth_unit_mm},
+        "board": rec.info.board.to_json(),
+        "roi_size_px": rec.info.roi_size_px,
+        "frames": len(rec),
+        "frames_with_ground_truth": with_gt,
+        "objects": objects,
+        "difficult": difficult,
+        "depth_valid_fraction": round(valid / pixels, 4),
+    }
+
+
+def _run_check(args: argparse.Namespace) -> int:
+    s = summarise(Recording(args.dir))
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    cam, board = s["camera"], s["board"]
+    (fx, _, cx), (_, fy, cy), _ = cam["K"]
+    markers = ", ".join(f"{i} ({x:g}, {y:g})" for i, (x, y) in board["markers"].items())
+    print(f"recording  {s['recording']}\n"
+          f"source     {s['source']}\n"
+          f"camera     {cam['width']}x{cam['height']}, K fx {fx:g} fy {fy:g} cx {cx:g} cy {cy:g}, "
+          f"depth unit {cam['depth_unit_mm']:g} mm\n"
+          f"board      {board['dictionary']}, {board['marker_size_mm']:g} mm markers at {markers} mm; "
+          f"ROI {s['roi_size_px']} px\n"
+          f"frames     {s['frames']}, {s['frames_with_ground_truth']} with ground truth\n"
+          f"objects    {s['objects']}, {s['difficult']} difficult (visible_fraction < 0.5)\n"
+          f"depth      {100 * s['depth_valid_fraction']:.1f} % of pixels valid")
+    return 0
+
+
+def _run_roi(args: argparse.Namespace) -> int:
+    rec = Recording(args.dir)
+    size = args.size or rec.info.roi_size_px
+    scale = np.array([size / rec.info.roi_size_px] * 4 + [1.0])
+    labelled = {}  # read every frame's labels first: a bad class name must not leave a half-written set
+    for i in rec.indices:
+        objects = rec.read_meta(i).get("objects")
+        if objects is not None:
+            ids = class_ids([o.class_name for o in objects], args.classes, rec.frame_path(i, "json"))
+            labelled[i] = (np.array([o.rbox for o in objects], dtype=np.float64).reshape(-1, 5) * scale, ids)
+    detector = MarkerDetector(rec.info.board)
+    writer = RboxSetWriter(args.out, args.classes)
+    unresolved: list[int] = []
+    predicted = objects_written = 0
+    for i in tqdm(sorted(labelled), desc="roi", unit="frame", disable=None):
+        frame = rec.read(i)
+        corners = detector.detect(frame.color)
+        centres = roi_centres(corners, rec.info.board, frame.K, rec.info.camera.dist)
+        if centres is None:
+            unresolved.append(i)
+            continue
+        predicted += not set(ROI_MARKER_IDS) <= set(corners)
+        boxes, ids = labelled[i]
+        writer.add(f"{i:06d}.png", warp_roi(frame.color, roi_homography(centres, size), size), boxes, ids)
+        objects_written += len(boxes)
+    written = len(labelled) - len(unresolved)
+    print(f"wrote {written} ROI images ({size}x{size} px, {objects_written} objects) to {args.out}; "
+          f"{predicted} with markers predicted from the board pose")
+    if len(rec) > len(labelled):
+        print(f"skipped {len(rec) - len(labelled)} frames without ground truth")
+    if unresolved:
+        shown = ", ".join(f"{i:06d}" for i in unresolved[:10]) + (", ..." if len(unresolved) > 10 else "")
+        print(f"skipped {len(unresolved)} frames whose markers could not be resolved: {shown}")
+    if not written:
+        print(f"error: {args.dir}: no frame with ground truth and resolvable markers", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _roi_size(text: str) -> int:
+    try:
+        size = int(text)
+    except ValueError:
+        size = 0
+    if size < 32:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 32, got {text!r}")
+    return size
