@@ -44,6 +44,18 @@ class Board:
         """Centres of markers 0..3 as a (4, 2) array, in ROI-corner order."""
         return np.stack([self.centre_mm(i) for i in ROI_MARKER_IDS])
 
+    def problems(self) -> list[tuple[str, str]]:
+        """What is wrong with this board, as (key, message) pairs; empty when it is usable."""
+        out = []
+        if self.dictionary not in aruco_dictionary_names():
+            out.append(("dictionary", f"unknown ArUco dictionary {self.dictionary!r}"))
+        if self.marker_size_mm <= 0:
+            out.append(("marker_size_mm", "expected a positive size in mm"))
+        missing = [i for i in ROI_MARKER_IDS if i not in self.markers]
+        if missing:
+            out.append(("markers", f"markers {missing} missing; IDs 0..3 define the ROI"))
+        return out
+
     def to_json(self) -> dict:
         """The recording.json ``board`` object."""
         return {

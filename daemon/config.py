@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
-from daemon.board import Board, aruco_dictionary_names
+from daemon.board import Board
 
 T = TypeVar("T")
 
@@ -81,13 +81,10 @@ def load_config(path: str | Path) -> Config:
 
 
 def _check_board(board: Board, file: Path) -> None:
-    if board.dictionary not in aruco_dictionary_names():
-        raise ConfigError(file, "board.dictionary", f"unknown ArUco dictionary {board.dictionary!r}")
-    if board.marker_size_mm <= 0:
-        raise ConfigError(file, "board.marker_size_mm", "expected a positive size in mm")
-    missing = [i for i in (0, 1, 2, 3) if i not in board.markers]
-    if missing:
-        raise ConfigError(file, "board.markers", f"markers {missing} missing; IDs 0..3 define the ROI")
+    problems = board.problems()
+    if problems:
+        key, message = problems[0]
+        raise ConfigError(file, f"board.{key}", message)
 
 
 def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", base_dir: Path | None = None) -> T:

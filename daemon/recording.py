@@ -143,6 +143,10 @@ def parse_recording_info(data: Any, path: Path) -> RecordingInfo:
         board = from_mapping(Board, data.get("board"), file=path, key="board")
     except ConfigError as e:
         raise RecordingError(path, f"{e.key}: {e.message}") from None
+    problems = board.problems()
+    if problems:
+        key, message = problems[0]
+        raise RecordingError(path, f"board.{key}: {message}")
     roi = data.get("roi", {"size_px": 300})
     size = roi.get("size_px") if isinstance(roi, dict) else None
     if not isinstance(size, int) or size < 32:

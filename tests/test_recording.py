@@ -209,6 +209,8 @@ def test_wrong_format_tag(rec: Path, tag: Any) -> None:
     (lambda d: d["board"]["markers"].update({"1": [1]}), "board.markers.1: expected an array of 2 values"),
     (lambda d: d["board"].update(colour="red"), "board.colour: unknown key"),
     (lambda d: d.pop("board"), "board: expected a table"),
+    (lambda d: d["board"].update(dictionary="DICT_NOPE"), "board.dictionary: unknown ArUco dictionary"),
+    (lambda d: d["board"]["markers"].pop("3"), "board.markers: markers [3] missing"),
     (lambda d: d["roi"].update(size_px=8), "roi.size_px: expected an integer >= 32"),
 ])
 def test_bad_recording_json(rec: Path, change: Any, fragment: str) -> None:
