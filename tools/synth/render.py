@@ -165,7 +165,8 @@ def render(scene: Scene) -> Render:
     for i, (sel, loc, part) in pen_local.items():
         _print_text(scene.pens[i], sel, loc, part, albedo)
 
-    lit = _shadow_mask(scene, p, ids)
+    # soft shadow edges: an area light's penumbra, a couple of pixels wide
+    lit = cv2.GaussianBlur(_shadow_mask(scene, p, ids).reshape(HEIGHT, WIDTH), (0, 0), 1.5).ravel()
     color, highlight = _shade(scene, p, d, normal, albedo, spec, shin, lit)
     shape = (HEIGHT, WIDTH)
     luma = albedo.mean(axis=1).reshape(shape)

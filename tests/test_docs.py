@@ -1,0 +1,33 @@
+"""Documentation that users rely on stays true: the formats contract and the README's commands."""
+
+from __future__ import annotations
+
+import re
+
+from conftest import PROJECT_ROOT, skip_or_fail
+
+from tools.cli import COMMANDS
+
+
+def test_formats_doc_is_the_shared_contract() -> None:
+    """docs/formats.md is the contract outside tools depend on: it must equal ../shared/FORMATS.md."""
+    shared = PROJECT_ROOT.parent / "shared" / "FORMATS.md"
+    if not shared.is_file():
+        skip_or_fail(f"{shared} not found")
+    assert (PROJECT_ROOT / "docs" / "formats.md").read_text() == shared.read_text()
+
+
+def test_readme_quick_start_is_two_make_targets_that_exist() -> None:
+    readme = (PROJECT_ROOT / "README.md").read_text()
+    block = readme.split("## Quick start", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
+    commands = [line.split("#")[0].strip() for line in block.strip().splitlines()]
+    assert commands == ["make demo", "make test"]
+    makefile = (PROJECT_ROOT / "Makefile").read_text()
+    for target in ("demo", "test"):
+        assert re.search(rf"^{target}:", makefile, re.M)
+
+
+def test_readme_mentions_only_existing_subcommands() -> None:
+    readme = (PROJECT_ROOT / "README.md").read_text()
+    used = set(re.findall(r"`binpick ([a-z]+)", readme))
+    assert used and used <= set(COMMANDS)
