@@ -1,0 +1,106 @@
+"""Pick poses from boxes + depth: the metric method against generated ground truth, the paper method, fallbacks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.markers import BoardPose, MarkerDetector, estimate_board_pose, roi_centres, roi_homography
+from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, paper_pose
+from daemon.recording import Recording
+from tools.synth.generate import generate
+
+K = np.array([[380.0, 0, 320.0], [0, 380.0, 240.0], [0, 0, 1]])
+
+
+def _straight_down(height: float = 800.0) -> BoardPose:
+    """Camera looking straight down at the board centre (275, 275) mm from ``height``."""
+    return BoardPose(np.eye(3), np.array([-275.0, -275.0, height]), 0.0)
+
+
+def _roi_homography(pose: BoardPose) -> np.ndarray:
+    centres = np.array([[0, 0, 0], [550, 0, 0], [0, 550, 0], [550, 550, 0.0]])
+    pc = centres @ pose.R.T + pose.t
+    px = (pc @ K.T)[:, :2] / pc[:, 2:3]
+    return roi_homography(px, 300)
+
+
+def _seen_at(table_xy: tuple[float, float], h: float, height: float = 800.0) -> tuple[float, float]:
+    """Board x, y of a point at height h whose ray meets the table at ``table_xy`` (camera above (275, 275))."""
+    return tuple(275.0 + (v - 275.0) * (height - h) / height for v in table_xy)
+
+
+def _flat_depth(pose: BoardPose, h: float) -> np.ndarray:
+    return np.full((480, 640), pose.t[2] - h, np.uint16)
+
+
+def test_metric_pose_of_a_flat_object_is_exact() -> None:
+    pose = _straight_down()
+    H = _roi_homography(pose)
+    rbox = np.array([150.0, 120.0, 70.0, 18.0, 30.0])  # ROI px: 1.833 mm/px
+    p = metric_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 20.0), K, pose, fallback_height_mm=0.0)
+    assert p.position_mm == pytest.approx((*_seen_at((150 * 550 / 300, 120 * 550 / 300), 20.0), 20.0), abs=0.6)
+    assert p.yaw_deg == pytest.approx(150.0, abs=0.2)  # CCW on screen 30° = board yaw −30° (y points down)
+    assert p.valid_depth_share == 1.0 and not p.low_confidence
+
+
+def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
+    pose = _straight_down()
+    H = _roi_homography(pose)
+    rbox = np.array([150.0, 120.0, 70.0, 18.0, 0.0])
+    p = metric_pose(rbox, np.linalg.inv(H), np.zeros((480, 640), np.uint16), K, pose, fallback_height_mm=35.0)
+    assert p.low_confidence and p.valid_depth_share == 0.0
+    assert p.position_mm[2] == 35.0
+    assert p.position_mm[:2] == pytest.approx(_seen_at((275.0, 220.0), 35.0), abs=0.1)  # on the ray, at h = 35
+
+
+def test_paper_method_uses_the_planar_scale_and_the_centre_pixel() -> None:
+    pose = _straight_down()
+    H = _roi_homography(pose)
+    assert camera_height_mm(pose) == pytest.approx(800.0)
+    rbox = np.array([150.0, 120.0, 70.0, 18.0, 30.0])
+    p = paper_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 20.0), 2.0, camera_height_mm(pose))
+    assert p.position_mm == pytest.approx((300.0, 240.0, 20.0))  # the paper's 2 mm/px
+    assert p.yaw_deg == pytest.approx(150.0)
+
+
+def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:
+    rng = np.random.default_rng(0)
+    s = rng.uniform(10, 60, 400)  # only one side of the centre visible
+    h = 30.0 + 0.2 * s + rng.normal(0, 0.8, 400)
+    h[:40] += 25.0  # an occluder's pixels
+    assert fit_height_along_axis(s, h) == pytest.approx(30.0, abs=1.0)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("pose") / "paper"
+    generate(out, 10, seed=21, preset="paper", progress=False)
+    return out
+
+
+def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path) -> None:
+    """With ground-truth boxes, markers found in the image and the measured depth: DESIGN.md's pose targets."""
+    rec = Recording(scenes)
+    errors, h_errors, yaw_errors = [], [], []
+    for f in rec:
+        corners = MarkerDetector(rec.info.board).detect(f.color)
+        H = roi_homography(roi_centres(corners, rec.info.board, f.K), 300)
+        board_pose = estimate_board_pose(corners, rec.info.board, f.K)
+        boxes = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
+        for k, o in enumerate(f.objects):
+            if o.difficult:
+                continue
+            p = metric_pose(boxes[k], np.linalg.inv(H), f.depth, f.K, board_pose,
+                            others=np.delete(boxes, k, axis=0), fallback_height_mm=20.0)
+            e = np.subtract(p.position_mm, o.position_mm)
+            errors.append(np.linalg.norm(e))
+            h_errors.append(abs(e[2]))
+            d = abs(p.yaw_deg - o.yaw_deg) % 180
+            yaw_errors.append(min(d, 180 - d))
+    assert len(errors) >= 20
+    assert np.mean(errors) <= 3.0 and np.max(errors) <= 15.0
+    assert np.mean(h_errors) <= 2.0
+    assert np.mean(yaw_errors) <= 1.0 and np.max(yaw_errors) < 45.0
