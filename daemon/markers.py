@@ -126,3 +126,28 @@ def roi_homography(centres_px: np.ndarray, size_px: int) -> np.ndarray:
 def warp_roi(image: np.ndarray, H: np.ndarray, size_px: int) -> np.ndarray:
     """The ROI image: ``image`` warped by ``H`` to ``size_px`` × ``size_px`` (bilinear)."""
     return cv2.warpPerspective(image, H, (size_px, size_px), flags=cv2.INTER_LINEAR)
+
+
+@dataclass(frozen=True)
+class RoiView:
+    """Where the ROI is in one camera image: homography, marker centres, detected corners, board pose."""
+
+    H: np.ndarray
+    """Image pixels → ROI pixels."""
+    centres_px: np.ndarray
+    corners: dict[int, np.ndarray]
+    pose: BoardPose | None
+    predicted: tuple[int, ...]
+    """ROI marker IDs not detected, whose centres come from the board pose."""
+
+
+def locate_roi(detector: MarkerDetector, image: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
+               size_px: int) -> RoiView | None:
+    """Detect the markers and resolve the ROI (board-pose fallback for hidden markers); None if impossible."""
+    corners = detector.detect(image)
+    centres = roi_centres(corners, detector.board, K, dist)
+    if centres is None:
+        return None
+    pose = estimate_board_pose(corners, detector.board, K, dist)
+    predicted = tuple(i for i in ROI_MARKER_IDS if i not in corners)
+    return RoiView(roi_homography(centres, size_px), centres, corners, pose, predicted)

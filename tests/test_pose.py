@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.markers import BoardPose, MarkerDetector, estimate_board_pose, roi_centres, roi_homography
+from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
 from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, paper_pose
 from daemon.recording import Recording
 from tools.synth.generate import generate
@@ -86,9 +86,8 @@ def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path)
     rec = Recording(scenes)
     errors, h_errors, yaw_errors = [], [], []
     for f in rec:
-        corners = MarkerDetector(rec.info.board).detect(f.color)
-        H = roi_homography(roi_centres(corners, rec.info.board, f.K), 300)
-        board_pose = estimate_board_pose(corners, rec.info.board, f.K)
+        view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
+        H, board_pose = view.H, view.pose
         boxes = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
         for k, o in enumerate(f.objects):
             if o.difficult:

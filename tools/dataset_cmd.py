@@ -19,8 +19,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from daemon.board import ROI_MARKER_IDS
-from daemon.markers import MarkerDetector, roi_centres, roi_homography, warp_roi
+from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.recording import Recording, RecordingError
 from tools.labels.annotation import LabelError
 from tools.labels.import_cmd import add_classes_option
@@ -123,14 +122,13 @@ def _run_roi(args: argparse.Namespace) -> int:
     predicted = objects_written = 0
     for i in tqdm(sorted(labelled), desc="roi", unit="frame", disable=None):
         frame = rec.read(i)
-        corners = detector.detect(frame.color)
-        centres = roi_centres(corners, rec.info.board, frame.K, rec.info.camera.dist)
-        if centres is None:
+        view = locate_roi(detector, frame.color, frame.K, rec.info.camera.dist, size)
+        if view is None:
             unresolved.append(i)
             continue
-        predicted += not set(ROI_MARKER_IDS) <= set(corners)
+        predicted += bool(view.predicted)
         boxes, ids = labelled[i]
-        writer.add(f"{i:06d}.png", warp_roi(frame.color, roi_homography(centres, size), size), boxes, ids)
+        writer.add(f"{i:06d}.png", warp_roi(frame.color, view.H, size), boxes, ids)
         objects_written += len(boxes)
     written = len(labelled) - len(unresolved)
     print(f"wrote {written} ROI images ({size}x{size} px, {objects_written} objects) to {args.out}; "

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from daemon.annotate import draw_markers, draw_rboxes, put_label
-from daemon.markers import MarkerDetector, marker_centres, roi_centres, roi_homography, warp_roi
+from daemon.board import ROI_MARKER_IDS
+from daemon.markers import MarkerDetector, locate_roi, marker_centres, warp_roi
 from daemon.recording import Recording
 from tools.synth.generate import generate
 
@@ -28,15 +29,14 @@ def preview(rec: Recording, index: int) -> np.ndarray:
     """Camera frame (markers) beside the ROI ×2 (ground-truth boxes), one picture."""
     frame = rec.read(index)
     board, size = rec.info.board, rec.info.roi_size_px
-    corners = MarkerDetector(board).detect(frame.color)
-    centres = roi_centres(corners, board, frame.K, rec.info.camera.dist)
-    predicted = dict(enumerate(centres)) if centres is not None else {}
-    left = draw_markers(frame.color, corners, predicted)
-    if centres is None:
+    view = locate_roi(MarkerDetector(board), frame.color, frame.K, rec.info.camera.dist, size)
+    corners = view.corners if view else {}
+    left = draw_markers(frame.color, corners, dict(zip(ROI_MARKER_IDS, view.centres_px, strict=True)) if view else {})
+    if view is None:
         right = np.zeros((480, 600, 3), np.uint8)
         put_label(right, "markers not resolved", (20, 40))
     else:
-        roi = warp_roi(frame.color, roi_homography(centres, size), size)
+        roi = warp_roi(frame.color, view.H, size)
         boxes = np.array([o.rbox for o in frame.objects or []]).reshape(-1, 5)
         objects = frame.objects or []
         labels = [f"{k} h={o.position_mm[2]:.0f}" if o.position_mm else str(k) for k, o in enumerate(objects)]
