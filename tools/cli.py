@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("tools.dataset_cmd", "validate and summarise a recording, or warp it into a .rbox ROI set"),
     "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),
     "import": ("tools.labels.import_cmd", "convert roLabelImg / DOTA annotations into a .rbox image set"),
+    "priors": ("tools.priors_cmd", "count DRBox-v2 priors and time their matching per angle step (Table 1)"),
     "demo": ("tools.demo", "generate a small scene set and show a preview (the README's run command)"),
 }
 
