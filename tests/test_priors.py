@@ -14,12 +14,12 @@ from daemon.detect.priors import (
     IGNORED,
     NEGATIVE,
     PriorConfig,
-    ariou180,
     derive_sizes_from_labels,
     make_priors,
     match_priors,
     prior_count,
 )
+from daemon.geometry.iou import ariou180_matrix
 from daemon.geometry.rbox import normalize_rbox, rbox_to_corners
 from tools.cli import main as cli_main
 from tools.labels.rbox_set import RboxSetWriter
@@ -111,10 +111,10 @@ def test_closed_form_ariou_equals_polygon_reference() -> None:
     cases = [*zip(priors, gt, strict=True), *((np.array(p, float), np.array(g, float)) for p, g in special)]
     for prior, target in cases:
         expected = polygon_ariou(prior, target)
-        assert ariou180(prior, target)[0, 0] == pytest.approx(expected, abs=1e-9)
-    assert ariou180(*map(np.array, special[1]))[0, 0] == pytest.approx(1.0)
-    assert ariou180(*map(np.array, special[2]))[0, 0] == pytest.approx(0.0, abs=1e-12)
-    assert ariou180(*map(np.array, special[3]))[0, 0] == 0.0
+        assert ariou180_matrix([prior], [target])[0, 0] == pytest.approx(expected, abs=1e-9)
+    assert ariou180_matrix(*([np.array(b)] for b in special[1]))[0, 0] == pytest.approx(1.0)
+    assert ariou180_matrix(*([np.array(b)] for b in special[2]))[0, 0] == pytest.approx(0.0, abs=1e-12)
+    assert ariou180_matrix(*([np.array(b)] for b in special[3]))[0, 0] == 0.0
 
 
 def test_match_quality_is_ariou_of_each_prior() -> None:
@@ -137,14 +137,14 @@ def test_best_prior_is_forced_positive_below_threshold() -> None:
     """The fork's square priors never reach ArIoU180 0.5 with a pen: only the forced best prior is positive."""
     priors = make_priors(PriorConfig.fork())
     matched, quality = match_priors(priors, [PEN])
-    assert np.flatnonzero(matched >= 0).tolist() == [int(ariou180(priors, PEN)[:, 0].argmax())]
+    assert np.flatnonzero(matched >= 0).tolist() == [int(ariou180_matrix(priors, [PEN])[:, 0].argmax())]
     assert 0 < quality[matched == 0][0] < 0.5
 
 
 def test_threshold_and_best_gt() -> None:
     priors = make_priors(PriorConfig.shipped())
     gt = np.array([PEN, (170.0, 150.0, 78.0, 18.0, 40.0)])  # crossing pens compete for priors
-    q = ariou180(priors, gt)
+    q = ariou180_matrix(priors, gt)
     forced = [int(q[:, k].argmax()) for k in range(2)]
     others = np.setdiff1d(np.arange(len(priors)), forced)
     counts = []
@@ -178,7 +178,7 @@ def test_ignore_mask() -> None:
     fork = make_priors(PriorConfig.fork())
     matched, _ = match_priors(fork, [PEN, PEN], ignore=[True, False])
     assert (matched == 1).sum() == 1 and (matched == IGNORED).sum() == 1
-    assert int(np.flatnonzero(matched == 1)[0]) == int(ariou180(fork, PEN)[:, 0].argmax())
+    assert int(np.flatnonzero(matched == 1)[0]) == int(ariou180_matrix(fork, [PEN])[:, 0].argmax())
 
 
 def test_no_gt_and_gt_outside() -> None:

@@ -11,11 +11,9 @@ so a head emitting ``S·A·C`` channels per cell in the order (size, angle, valu
 ``(F·F·S·A, C)`` and the levels concatenate. (The reference DrBox-v2 code loops angle before size; the
 network is ours, and size before angle keeps all angles of one location adjacent, which matching exploits.)
 
-**ArIoU180** (DRBox-v2): ``IoU(prior turned to the GT's angle, gt) · |cos(θ_prior − θ_gt)|``. Turned to the
-GT's angle, the prior's long axis lies along the GT's, so in the GT's frame both are axis-aligned rectangles
-and their IoU is a product of two interval overlaps: exact, closed form, no polygon clipping. That IoU does
-not depend on the prior's own angle, so matching computes it once per *location* (level, y, x, size) and
-multiplies by the per-angle cosine.
+**ArIoU180** (DRBox-v2, :func:`daemon.geometry.iou.ariou180_matrix`): ``IoU(prior turned to the GT's angle,
+gt) · |cos(θ_prior − θ_gt)|``, in closed form. That IoU does not depend on the prior's own angle, so matching
+computes it once per *location* (level, y, x, size) and multiplies by the per-angle cosine.
 """
 
 from __future__ import annotations
@@ -26,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from daemon.geometry.iou import ariou180_matrix, turned_iou
 from daemon.geometry.rbox import normalize_rbox
 
 NEGATIVE = -1
@@ -125,18 +124,6 @@ def make_priors(cfg: PriorConfig) -> np.ndarray:
     return priors
 
 
-def ariou180(boxes: ArrayLike, gt: ArrayLike) -> np.ndarray:
-    """ArIoU180 ``(N, G)`` of each box (prior or detection) with each ground truth, in closed form.
-
-    ``IoU(box turned to the GT's angle, gt) · |cos(θ_box − θ_gt)|`` (module docstring); both are normalised
-    first, so the box's long axis is the one laid along the GT's.
-    """
-    b = normalize_rbox(np.asarray(boxes, dtype=np.float64).reshape(-1, 5))
-    g = normalize_rbox(np.asarray(gt, dtype=np.float64).reshape(-1, 5))
-    cos = np.abs(np.cos(np.deg2rad(b[None, :, 4] - g[:, 4:5])))
-    return (_turned_iou(b[:, :4], g) * cos).T
-
-
 def match_priors(priors: np.ndarray, gt: ArrayLike, *, threshold: float = 0.5,
                  ignore: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """DRBox-v2 matching of priors to ground truth: ``(matched_gt_index (P,) int64, match_quality (P,))``.
@@ -165,7 +152,7 @@ def match_priors(priors: np.ndarray, gt: ArrayLike, *, threshold: float = 0.5,
     quality = np.zeros(len(priors))
     if not len(g):
         return matched, quality
-    iou = _turned_iou(locations, g)  # (G, L)
+    iou = turned_iou(locations[None, :, :4], g[:, None])  # (G, L): independent of the prior's angle
     cos = np.abs(np.cos(np.deg2rad(angles[None, :] - g[:, 4:5])))  # (G, A)
     angle_index = np.arange(len(angles))
     for k in range(len(g)):  # each GT touches only the locations it overlaps
@@ -230,27 +217,7 @@ def _worst_case_ariou(size: Size, stride: int, angle_step_deg: float) -> float:
     r = stride / math.sqrt(2.0)
     priors = np.column_stack([r * np.cos(phi), r * np.sin(phi), np.full_like(phi, length),
                               np.full_like(phi, width), np.full_like(phi, angle_step_deg / 2.0)])
-    return float(ariou180(priors, [0.0, 0.0, length, width, 0.0]).min())
-
-
-def _turned_iou(locations: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """IoU ``(G, L)`` of boxes ``(cx, cy, length, width)`` laid along each GT's axis with that GT: closed form.
-
-    In the GT's frame (long axis ``u = (cos a, −sin a)``, short axis ``v = (sin a, cos a)`` in pixels) both
-    rectangles are axis-aligned, so the intersection is the product of the interval overlaps along u and v.
-    """
-    a = np.deg2rad(gt[:, 4:5])
-    cos, sin = np.cos(a), np.sin(a)
-    dx = locations[:, 0] - gt[:, 0:1]
-    dy = locations[:, 1] - gt[:, 1:2]
-    inter = (_overlap(np.abs(dx * cos - dy * sin), locations[:, 2], gt[:, 2:3])
-             * _overlap(np.abs(dx * sin + dy * cos), locations[:, 3], gt[:, 3:4]))
-    return inter / (locations[:, 2] * locations[:, 3] + gt[:, 2:3] * gt[:, 3:4] - inter)
-
-
-def _overlap(distance: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Overlap length of two intervals of lengths ``a`` and ``b`` whose centres are ``distance`` apart."""
-    return np.clip(np.minimum((a + b) / 2.0 - distance, np.minimum(a, b)), 0.0, None)
+    return float(ariou180_matrix(priors, [[0.0, 0.0, length, width, 0.0]]).min())
 
 
 _checked_layout: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None

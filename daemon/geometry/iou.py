@@ -1,0 +1,209 @@
+"""Exact overlap of rotated boxes ``[cx, cy, length, width, angle_deg]`` (FORMATS.md §1), vectorised NumPy.
+
+The intersection of two rectangles is clipped exactly (Sutherland–Hodgman: the corners of ``a`` clipped by the
+four half-planes of ``b`` in fixed-size vertex buffers of 4, 5, … 8 slots, as each clip adds at most one
+vertex). No OpenCV: ``cv2.rotatedRectangleIntersection`` is imprecise near identical and edge-sharing boxes.
+Each pair is clipped in a frame centred on ``b``, so boxes far from the origin lose no precision, and pairs
+whose circumscribed circles are disjoint are never clipped. Paired forms broadcast their arguments like NumPy
+(``(..., 5)`` against ``(..., 5)``); ``*_matrix`` forms take ``(N, 5)`` and ``(M, 5)`` and return ``(N, M)``.
+
+ArIoU (DRBox-v2): ``ArIoU(A, B) = IoU(Â, B) · w(θA − θB)`` where Â is A turned about its own centre to B's
+angle, with ``w = |cos|`` for ``ariou180`` (a box and its 180° flip are the same object) and ``max(0, cos)``
+for ``ariou360`` (directed angles in [0, 360)). Â and B share their axes, so IoU(Â, B) is an axis-aligned
+overlap in B's frame: closed form, no clipping. It is asymmetric: A is the prior or the detection, B the
+ground truth. The angles are taken as given, so boxes should follow the convention (``length >= width``): a box
+written with its sides swapped and its angle turned by 90° is the same polygon but gets weight |cos 90°| = 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from daemon.geometry.rbox import _as_boxes, rbox_to_corners
+
+_CHUNK_PAIRS = 8192  # pairs per vectorised batch: temporaries stay small enough for the CPU cache
+# Signed distances within this fraction of the pair's size count as "on the line", so that coincident edges are
+# classified consistently (no sliver vertices); the area error it allows is ~1e-12 · size².
+_SNAP = 1e-12
+
+
+def polygon_area(poly: ArrayLike) -> np.ndarray:
+    """Signed shoelace area of polygons ``(..., K, 2)``, positive in the clockwise-on-screen corner order of rboxes."""
+    p = np.asarray(poly, dtype=np.float64)
+    p = p - p[..., :1, :]  # relative to the first vertex: no cancellation far from the origin
+    x, y = p[..., 0], p[..., 1]
+    return 0.5 * np.sum(x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y, axis=-1)
+
+
+def may_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """True where the circumscribed circles of ``a`` and ``b`` overlap (a cheap necessary test for any overlap)."""
+    reach = 0.5 * (np.hypot(a[..., 2], a[..., 3]) + np.hypot(b[..., 2], b[..., 3]))
+    return np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]) < reach
+
+
+def _clip_half_plane(x: np.ndarray, y: np.ndarray, count: np.ndarray,
+                     dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One Sutherland–Hodgman step: the part of each polygon where ``dist >= 0``, in buffers one slot longer.
+
+    ``x``, ``y`` are ``(P, K)`` vertex buffers holding ``count`` vertices, the unused slots filled with copies of
+    vertex 0 so that the cyclic buffer closes every polygon; ``dist`` ``(P, K)`` is each vertex's (snapped) signed
+    distance to the line. A vertex is kept when inside; a crossing point is added on every edge whose ends lie
+    strictly on opposite sides, so vertices on the line are never duplicated and a convex polygon gains at most
+    one vertex (K + 1 slots; should rounding ever produce more, the extra ones are dropped, never overflow).
+    """
+    n_pairs, n_slots = x.shape
+    n_out = n_slots + 1
+    nxt = np.arange(1, n_slots + 1) % n_slots  # each slot's successor (cheaper than np.roll on small arrays)
+    dist_nxt = dist[:, nxt]
+    emit = np.empty((n_pairs, n_slots, 2), dtype=bool)  # per edge: its start vertex, then its crossing point
+    emit[..., 0] = (np.arange(n_slots) < count[:, None]) & (dist >= 0.0)
+    emit[..., 1] = cross = dist * dist_nxt < 0.0
+    t = dist / np.where(cross, dist - dist_nxt, 1.0)
+    emit = emit.reshape(n_pairs, 2 * n_slots)
+    rank = np.cumsum(emit, axis=1)
+    slot = np.minimum(np.where(emit, rank - 1, n_out), n_out)  # slot n_out collects what is not emitted
+    rows = np.arange(n_pairs)[:, None]
+    count = np.minimum(rank[:, -1], n_out)
+    unused = np.arange(n_out) >= count[:, None]
+    candidates = np.empty((n_pairs, n_slots, 2))
+    clipped = []
+    for v in (x, y):
+        candidates[..., 0] = v
+        candidates[..., 1] = v + t * (v[:, nxt] - v)
+        out = np.zeros((n_pairs, n_out + 1))
+        out[rows, slot] = candidates.reshape(n_pairs, 2 * n_slots)
+        clipped.append(np.where(unused, out[:, :1], out[:, :n_out]))
+    return clipped[0], clipped[1], count
+
+
+def _clip_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact area of ``a ∩ b`` for paired boxes ``(P, 5)``: the shared clipping kernel of every public form."""
+    rel = a.copy()
+    rel[:, :2] -= b[:, :2]  # b's centre is the origin of the clipping frame
+    corners = rbox_to_corners(rel)
+    x, y = corners[..., 0], corners[..., 1]
+    count = np.full(len(a), 4)
+    theta = np.deg2rad(b[:, 4])
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    half_l, half_w = 0.5 * b[:, 2:3], 0.5 * b[:, 3:4]
+    snap = _SNAP * (np.hypot(a[:, 2], a[:, 3]) + np.hypot(b[:, 2], b[:, 3]))[:, None]
+    # b's long axis is (cos, -sin) on screen, its short axis (sin, cos): |u·p| <= l/2 and |v·p| <= w/2 inside b
+    for sign, half, ux, uy in ((1.0, half_l, cos, -sin), (-1.0, half_l, cos, -sin),
+                               (1.0, half_w, sin, cos), (-1.0, half_w, sin, cos)):
+        dist = half - sign * (x * ux + y * uy)
+        x, y, count = _clip_half_plane(x, y, count, np.where(np.abs(dist) <= snap, 0.0, dist))
+    return polygon_area(np.stack([x, y], axis=-1))
+
+
+def _intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection areas of paired ``(P, 5)`` boxes, clipping only pairs whose circumscribed circles overlap."""
+    out = np.zeros(len(a))
+    near = np.flatnonzero(may_overlap(a, b))
+    for start in range(0, len(near), _CHUNK_PAIRS):
+        idx = near[start:start + _CHUNK_PAIRS]
+        out[idx] = _clip_area(a[idx], b[idx])
+    return np.clip(out, 0.0, np.minimum(a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]))
+
+
+def _iou(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray) -> np.ndarray:
+    """IoU from the intersection and the two areas; 0 where the union is empty (zero-size boxes), never NaN."""
+    union = area_a + area_b - inter
+    return np.where(union > 0.0, inter / np.where(union > 0.0, union, 1.0), 0.0)
+
+
+def _paired_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of paired, flattened ``(P, 5)`` boxes."""
+    return _iou(_intersection_areas(a, b), a[:, 2] * a[:, 3], b[:, 2] * b[:, 3])
+
+
+def _matrix_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of all pairs of validated ``(N, 5)`` and ``(M, 5)`` boxes, in row blocks of about ``_CHUNK_PAIRS`` pairs."""
+    n, m = len(a), len(b)
+    inter = np.zeros((n, m))
+    rows = max(1, _CHUNK_PAIRS // max(m, 1))
+    for r0 in range(0, n, rows):
+        block = a[r0:r0 + rows]
+        pairs_a = np.repeat(block, m, axis=0)
+        pairs_b = np.tile(b, (len(block), 1))
+        inter[r0:r0 + rows] = _intersection_areas(pairs_a, pairs_b).reshape(len(block), m)
+    return _iou(inter, (a[:, 2] * a[:, 3])[:, None], (b[:, 2] * b[:, 3])[None, :])
+
+
+def _paired(a: ArrayLike, b: ArrayLike) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Both box stacks broadcast together and flattened to ``(P, 5)``, plus the leading shape to restore."""
+    fa, fb = np.broadcast_arrays(_as_boxes(a), _as_boxes(b))
+    return fa.reshape(-1, 5), fb.reshape(-1, 5), fa.shape[:-1]
+
+
+def _matrix_boxes(boxes: ArrayLike) -> np.ndarray:
+    """A ``(N, 5)`` box array for the all-pairs forms, rejecting other shapes."""
+    b = _as_boxes(boxes)
+    if b.ndim != 2:
+        raise ValueError(f"box matrix forms take (N, 5) arrays, got {b.shape}")
+    return b
+
+
+def _cos_delta(angle_a: np.ndarray, angle_b: np.ndarray) -> np.ndarray:
+    """Cosine of the angle difference in degrees, the ArIoU weight before folding."""
+    return np.cos(np.deg2rad(angle_a - angle_b))
+
+
+def _interval_overlap(distance: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Overlap length of two intervals of lengths ``a`` and ``b`` whose centres are ``distance`` apart."""
+    return np.clip(np.minimum((a + b) / 2.0 - distance, np.minimum(a, b)), 0.0, None)
+
+
+def turned_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes ``a`` (``cx, cy, length, width``, any angle) laid along ``b``'s axis with ``b``; broadcasts.
+
+    In b's frame (long axis ``u = (cos θ, −sin θ)``, short axis ``v = (sin θ, cos θ)`` in pixels) both
+    rectangles are axis-aligned, so the intersection is the product of the interval overlaps along u and v.
+    """
+    t = np.deg2rad(b[..., 4])
+    cos, sin = np.cos(t), np.sin(t)
+    dx, dy = a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]
+    inter = (_interval_overlap(np.abs(dx * cos - dy * sin), a[..., 2], b[..., 2])
+             * _interval_overlap(np.abs(dx * sin + dy * cos), a[..., 3], b[..., 3]))
+    return _iou(inter, a[..., 2] * a[..., 3], b[..., 2] * b[..., 3])
+
+
+def rbox_intersection_area(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Exact intersection area (px²) of paired rotated boxes, broadcast like NumPy: ``(N, 5), (N, 5) -> (N,)``."""
+    fa, fb, shape = _paired(a, b)
+    return _intersection_areas(fa, fb).reshape(shape)
+
+
+def rbox_iou(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Polygon IoU of paired rotated boxes, broadcast like NumPy: ``(N, 5), (N, 5) -> (N,)``."""
+    fa, fb, shape = _paired(a, b)
+    return _paired_iou(fa, fb).reshape(shape)
+
+
+def rbox_iou_matrix(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Polygon IoU of every pair, ``(N, 5), (M, 5) -> (N, M)``, in row blocks so thousands × thousands fit in memory."""
+    return _matrix_iou(_matrix_boxes(a), _matrix_boxes(b))
+
+
+def ariou180(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """DRBox-v2 ArIoU180 of paired boxes (a turned to b's angle, weighted by |cos Δθ|), broadcast like NumPy."""
+    fa, fb, shape = _paired(a, b)
+    return (turned_iou(fa, fb) * np.abs(_cos_delta(fa[:, 4], fb[:, 4]))).reshape(shape)
+
+
+def ariou180_matrix(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """ArIoU180 of every pair, a (priors, detections) against b (ground truth): ``(N, 5), (M, 5) -> (N, M)``."""
+    ma, mb = _matrix_boxes(a), _matrix_boxes(b)
+    return turned_iou(ma[:, None], mb[None]) * np.abs(_cos_delta(ma[:, None, 4], mb[None, :, 4]))
+
+
+def ariou360(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Head/tail ArIoU of paired boxes with directed angles in [0, 360): a turned to b, · max(0, cos Δθ)."""
+    fa, fb, shape = _paired(a, b)
+    return (turned_iou(fa, fb) * np.maximum(_cos_delta(fa[:, 4], fb[:, 4]), 0.0)).reshape(shape)
+
+
+def ariou360_matrix(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Head/tail ArIoU of every pair with directed angles: ``(N, 5), (M, 5) -> (N, M)``."""
+    ma, mb = _matrix_boxes(a), _matrix_boxes(b)
+    return turned_iou(ma[:, None], mb[None]) * np.maximum(_cos_delta(ma[:, None, 4], mb[None, :, 4]), 0.0)

@@ -1,0 +1,49 @@
+"""Greedy non-maximum suppression of rotated boxes ``[cx, cy, length, width, angle_deg]`` (FORMATS.md §1)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from daemon.geometry.iou import may_overlap, rbox_iou
+from daemon.geometry.rbox import _as_boxes
+
+
+def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, max_output: int | None = None,
+                class_ids: ArrayLike | None = None) -> np.ndarray:
+    """Indices of the boxes kept by greedy NMS, best first, so that duplicate detections of one object collapse.
+
+    Boxes are visited in descending score (equal scores: lower index first); each kept box suppresses the
+    remaining ones of its class (all boxes are one class when ``class_ids`` is None) whose polygon IoU with it
+    exceeds ``iou_threshold``. The IoUs of all same-class pairs whose circumscribed circles meet are computed in
+    one vectorised call (each pair once), then the greedy pass walks that sparse result.
+    ``max_output`` caps the number kept over all classes (the highest scores win).
+    """
+    b = _as_boxes(boxes)
+    if b.ndim != 2:
+        raise ValueError(f"boxes must have shape (N, 5), got {b.shape}")
+    s = np.asarray(scores, dtype=np.float64)
+    cls = np.zeros(len(b), dtype=np.int64) if class_ids is None else np.asarray(class_ids)
+    if s.shape != (len(b),) or cls.shape != (len(b),):
+        raise ValueError(f"scores {s.shape} and class_ids {cls.shape} must have shape ({len(b)},)")
+    if max_output is not None and max_output < 0:
+        raise ValueError(f"max_output must be >= 0, got {max_output}")
+    limit = len(b) if max_output is None else max_output
+    order = np.argsort(-s, kind="stable")
+    b, cls = b[order], cls[order]
+    i, j = np.triu_indices(len(b), k=1)  # rank i above rank j
+    near = (cls[i] == cls[j]) & may_overlap(b[i], b[j])
+    i, j = i[near], j[near]
+    clash = rbox_iou(b[i], b[j]) > iou_threshold
+    rivals: list[list[int]] = [[] for _ in range(len(b))]
+    for a, c in zip(i[clash].tolist(), j[clash].tolist(), strict=True):
+        rivals[a].append(c)
+    suppressed = np.zeros(len(b), dtype=bool)
+    kept: list[int] = []
+    for k in range(len(b)):
+        if len(kept) >= limit:
+            break
+        if not suppressed[k]:
+            kept.append(k)
+            suppressed[rivals[k]] = True
+    return order[np.asarray(kept, dtype=np.int64)].astype(np.int64)

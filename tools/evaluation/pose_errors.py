@@ -1,0 +1,53 @@
+"""Pose errors of matched detections: the ``pose`` block of the `binpick eval` JSON (FORMATS.md §3).
+
+Position error is the Euclidean distance between predicted and true ``position_mm`` (the paper's Eq. 13);
+orientation error is ``min(|a−b| mod 180, 180 − |a−b| mod 180)`` (a 180° flip is no error, a 90°
+length/width swap is 90°); ``swapped_90`` counts orientation errors above 45°. Percentiles use NumPy's
+default linear interpolation. With no matched pair every statistic is 0.0 and ``matched`` 0, so the JSON
+keeps its exact shape (JSON has no NaN).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+SWAP_DEG = 45.0
+"""Orientation errors above this count as a length/width swap (``swapped_90``)."""
+
+
+def orientation_error_deg(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Angle between two head/tail-free axes in degrees, in [0, 90] (FORMATS.md §1)."""
+    d = np.mod(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)), 180.0)
+    return np.minimum(d, 180.0 - d)
+
+
+def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float]:
+    """Named summary statistics of ``values`` as plain floats, all 0.0 when there are none."""
+    if values.size == 0:
+        return dict.fromkeys(names, 0.0)
+    compute = {"mean": np.mean, "median": np.median, "p95": lambda v: np.percentile(v, 95), "max": np.max}
+    return {name: float(compute[name](values)) for name in names}
+
+
+def pose_block(pred_position_mm: ArrayLike, pred_yaw_deg: ArrayLike, true_position_mm: ArrayLike,
+               true_yaw_deg: ArrayLike) -> dict[str, Any]:
+    """The FORMATS.md §3 ``pose`` dict for K matched pairs (positions (K, 3) [x, y, h] mm, yaws (K,) degrees)."""
+    pred = np.asarray(pred_position_mm, dtype=np.float64).reshape(-1, 3)
+    true = np.asarray(true_position_mm, dtype=np.float64).reshape(-1, 3)
+    pred_yaw = np.asarray(pred_yaw_deg, dtype=np.float64).reshape(-1)
+    true_yaw = np.asarray(true_yaw_deg, dtype=np.float64).reshape(-1)
+    if not len(pred) == len(true) == len(pred_yaw) == len(true_yaw):
+        raise ValueError(f"pose pairs differ in length: {len(pred)}, {len(true)}, {len(pred_yaw)}, {len(true_yaw)}")
+    diff = pred - true
+    axis = np.abs(diff).mean(axis=0) if len(diff) else np.zeros(3)
+    orientation = orientation_error_deg(pred_yaw, true_yaw)
+    return {
+        "matched": len(pred),
+        "position_error_mm": _stats(np.linalg.norm(diff, axis=1), ("mean", "median", "p95", "max")),
+        "axis_abs_error_mm": {"x": float(axis[0]), "y": float(axis[1]), "h": float(axis[2])},
+        "orientation_error_deg": _stats(orientation, ("mean", "p95", "max")),
+        "swapped_90": int(np.count_nonzero(orientation > SWAP_DEG)),
+    }
