@@ -25,8 +25,7 @@ def draw_rboxes(image: np.ndarray, boxes: np.ndarray, *, color: tuple[int, int, 
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     if not len(boxes):
         return out
-    # pixel centres: x' = s·x + (s − 1)/2 under an s× resize
-    corners = rbox_to_corners(boxes) * scale + (scale - 1) / 2
+    corners = rbox_to_corners(scale_rboxes(boxes, scale))
     for k, quad in enumerate(corners):
         pts = np.rint(quad * 16).astype(np.int32)
         cv2.polylines(out, [pts], True, color, thickness, cv2.LINE_AA, shift=4)
@@ -36,6 +35,14 @@ def draw_rboxes(image: np.ndarray, boxes: np.ndarray, *, color: tuple[int, int, 
         if labels is not None:
             x, y = np.rint(quad.min(axis=0)).astype(int)
             put_label(out, labels[k], (int(x), max(int(y) - 3, 10)), color)
+    return out
+
+
+def scale_rboxes(boxes: np.ndarray, scale: float) -> np.ndarray:
+    """Boxes in the pixels of the image resized by ``scale`` (pixel centres: x' = s·x + (s − 1)/2)."""
+    out = np.array(boxes, dtype=np.float64).reshape(-1, 5)
+    out[:, :4] *= scale
+    out[:, :2] += (scale - 1) / 2
     return out
 
 

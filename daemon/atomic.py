@@ -17,6 +17,7 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _mode_for(path))
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -39,6 +40,16 @@ def write_png_atomic(path: str | os.PathLike[str], image: np.ndarray) -> None:
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     write_bytes_atomic(path, buf.tobytes())
+
+
+def _mode_for(path: Path) -> int:
+    """The file mode to write with: the replaced file's, else rw-r--r-- less the umask (mkstemp's is 0600)."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def _fsync_dir(folder: Path) -> None:

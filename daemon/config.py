@@ -119,6 +119,8 @@ def _rebase_paths(value: Any, base_dir: Path) -> Any:
 
 def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path | None) -> Any:
     origin, args = get_origin(tp), get_args(tp)
+    if tp is Any:  # free-form data (e.g. a model card's provenance), kept as parsed
+        return value
     if dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, file=file, key=key, base_dir=base_dir)
     if origin in (Union, types.UnionType):

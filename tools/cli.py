@@ -17,6 +17,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),
     "import": ("tools.labels.import_cmd", "convert roLabelImg / DOTA annotations into a .rbox image set"),
     "priors": ("tools.priors_cmd", "count DRBox-v2 priors and time their matching per angle step (Table 1)"),
+    "train": ("tools.train_cmd", "train a DRBox-v2 detector (needs the train extra)"),
+    "export": ("tools.export_cmd", "export a checkpoint to ONNX fp32 + int8 with model cards (train extra)"),
+    "eval": ("tools.eval_cmd", "evaluate a model on labelled data: AP11 (Table 2), pose errors (Table 3), plots"),
     "demo": ("tools.demo", "generate a small scene set and show a preview (the README's run command)"),
 }
 

@@ -1,0 +1,84 @@
+"""The runtime detector: an ONNX model (backbone + heads only) and its card; decoding and NMS in NumPy.
+
+Everything that can be wrong with a model is checked when it is loaded — card, checksum, input shape, prior
+count — so a bad model stops the daemon at start-up, not in the middle of a shift.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card, sha256_file
+from daemon.detect.postprocess import Detections, postprocess
+from daemon.detect.priors import make_priors, prior_count
+
+
+def session_options(threads: int) -> ort.SessionOptions:
+    """ONNX Runtime options for a small CPU model: ``threads`` intra-op threads, sequential execution."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    return opts
+
+
+class Detector:
+    """Detects rotated boxes in ROI images with a verified ONNX model."""
+
+    def __init__(self, model_path: str | Path, *, threads: int = 2, score_threshold: float | None = None,
+                 nms_iou: float | None = None) -> None:
+        self.model_path = Path(model_path)
+        if not self.model_path.is_file():
+            raise ModelError(f"{self.model_path}: model file missing")
+        self.card: ModelCard = load_card(card_path(self.model_path))
+        digest = sha256_file(self.model_path)
+        if digest != self.card.sha256:
+            raise ModelError(f"{self.model_path}: sha256 {digest[:12]}… does not match its card "
+                             f"({self.card.sha256[:12]}…): corrupt or replaced model")
+        try:
+            self.session = ort.InferenceSession(str(self.model_path), session_options(threads),
+                                                providers=["CPUExecutionProvider"])
+        except Exception as e:  # ORT raises its own exception types for unreadable graphs
+            raise ModelError(f"{self.model_path}: ONNX Runtime cannot load it ({e})") from None
+        self._check_shapes()
+        self.priors = make_priors(self.card.priors)
+        self.score_threshold = self.card.score_threshold if score_threshold is None else score_threshold
+        self.nms_iou = self.card.nms_iou if nms_iou is None else nms_iou
+        self._input = self.session.get_inputs()[0].name
+
+    @property
+    def size(self) -> int:
+        return self.card.input_size_px
+
+    def _check_shapes(self) -> None:
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        s = self.card.input_size_px
+        if len(inputs) != 1 or list(inputs[0].shape)[1:] != [3, s, s]:
+            raise ModelError(f"{self.model_path}: input shape {inputs[0].shape} is not [1, 3, {s}, {s}] of its card")
+        names = {o.name: list(o.shape) for o in outputs}
+        p, c = prior_count(self.card.priors), len(self.card.classes) + 1
+        if names.get("loc", [None])[1:] != [p, 5] or names.get("conf", [None])[1:] != [p, c]:
+            raise ModelError(f"{self.model_path}: outputs {names} do not match the card's {p} priors × "
+                             f"(5 offsets, {c} class scores)")
+
+    def infer(self, roi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Raw network outputs for one BGR ROI image: offsets (P, 5) and class logits (P, C + 1)."""
+        if roi.shape != (self.size, self.size, 3):
+            raise ValueError(f"ROI must be {self.size}x{self.size}x3, got {roi.shape}")
+        x = np.ascontiguousarray(roi.transpose(2, 0, 1)[None], dtype=np.float32)
+        loc, conf = self.session.run(["loc", "conf"], {self._input: x})
+        return loc[0], conf[0]
+
+    def decode(self, loc: np.ndarray, conf: np.ndarray) -> Detections:
+        """Detections from raw outputs (thresholds from the card unless overridden)."""
+        return postprocess(loc, conf, self.priors, self.card.variances, score_threshold=self.score_threshold,
+                           nms_iou=self.nms_iou)
+
+    def detect(self, roi: np.ndarray) -> Detections:
+        """Rotated boxes, scores and class ids in one ROI image."""
+        return self.decode(*self.infer(roi))

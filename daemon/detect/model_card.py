@@ -1,0 +1,91 @@
+"""The model card: a JSON file beside each ONNX model saying what it expects, how it was made and how it scored.
+
+The runtime refuses a model whose card is missing or malformed, whose sha256 differs from the file, or whose
+input shape or prior count does not match the card, so a wrong or corrupt model fails at start-up.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from daemon.atomic import write_json_atomic
+from daemon.config import ConfigError, from_mapping
+from daemon.detect.encoding import VARIANCES
+from daemon.detect.priors import PriorConfig
+
+CARD_FORMAT = "binpick-model/1"
+
+
+class ModelError(RuntimeError):
+    """The model or its card cannot be used; the message names the file."""
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """Everything the runtime needs to use a model, and its provenance."""
+
+    name: str
+    file: str
+    """ONNX file name, in the card's folder."""
+    sha256: str
+    precision: Literal["fp32", "int8"]
+    backbone: str
+    priors: PriorConfig
+    classes: list[str]
+    variances: tuple[float, float, float, float, float] = VARIANCES
+    input_size_px: int = 300
+    input_layout: str = "NCHW float32 BGR 0..255 (normalised inside the graph)"
+    score_threshold: float = 0.5
+    nms_iou: float = 0.3
+    gflops: float = 0.0
+    training: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    format: str = CARD_FORMAT
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def card_path(model_path: str | Path) -> Path:
+    """``models/x.onnx`` → ``models/x.json``."""
+    return Path(model_path).with_suffix(".json")
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_card(path: str | Path) -> ModelCard:
+    """Read and validate a model card."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ModelError(f"{path}: model card missing (every model needs its card beside it)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelError(f"{path}: not a readable JSON model card ({e})") from None
+    if not isinstance(data, dict) or data.get("format") != CARD_FORMAT:
+        raise ModelError(f"{path}: format: expected {CARD_FORMAT!r}")
+    try:
+        card = from_mapping(ModelCard, data, file=path)
+    except ConfigError as e:
+        raise ModelError(str(e)) from None
+    except ValueError as e:  # PriorConfig's own geometry checks
+        raise ModelError(f"{path}: priors: {e}") from None
+    if not card.classes:
+        raise ModelError(f"{path}: classes: expected at least one class name")
+    return card
+
+
+def write_card(card: ModelCard, path: str | Path) -> None:
+    """Write a card atomically."""
+    write_json_atomic(path, card.to_json())

@@ -1,0 +1,63 @@
+"""From raw network outputs to detections, in NumPy: score threshold first, decode the survivors, rotated NMS.
+
+A DRBox head scores ~10⁵ priors; only the few above the threshold are decoded, so decoding costs little.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from daemon.detect.encoding import decode
+from daemon.geometry.nms import rotated_nms
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Rotated boxes in ROI pixels (N, 5), scores (N,), 1-based class ids (N,) as in ``.rbox`` files."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    class_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    @staticmethod
+    def empty() -> Detections:
+        return Detections(np.zeros((0, 5)), np.zeros(0), np.zeros(0, np.int64))
+
+
+def class_probabilities(logits: np.ndarray) -> np.ndarray:
+    """Softmax over the class axis (last), background first."""
+    z = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, variances: Sequence[float], *,
+                score_threshold: float, nms_iou: float, max_detections: int = 100, pre_nms_top_k: int = 1000
+                ) -> Detections:
+    """Detections of one image from its offsets (P, 5) and class logits (P, C + 1)."""
+    if logits.shape[1] == 2:  # one class: the softmax of two logits is a sigmoid of their difference
+        scores = 1.0 / (1.0 + np.exp(-(logits[:, 1] - logits[:, 0])))
+        cand = np.flatnonzero(scores > score_threshold)
+        cls = np.ones(len(cand), np.int64)
+        cand_scores = scores[cand]
+    else:
+        fg = class_probabilities(logits)[:, 1:]
+        cls0 = fg.argmax(axis=1)
+        best = fg[np.arange(len(fg)), cls0]
+        cand = np.flatnonzero(best > score_threshold)
+        cls = cls0[cand] + 1
+        cand_scores = best[cand]
+    if len(cand) == 0:
+        return Detections.empty()
+    if len(cand) > pre_nms_top_k:
+        top = np.argpartition(-cand_scores, pre_nms_top_k)[:pre_nms_top_k]
+        cand, cls, cand_scores = cand[top], cls[top], cand_scores[top]
+    boxes = decode(loc[cand], priors[cand], variances)
+    keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls)
+    return Detections(boxes[keep], cand_scores[keep], cls[keep])

@@ -1,0 +1,87 @@
+"""One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
+
+markers → ROI (homography, board pose) → warp → network → decode + NMS → back to the image (paper Eq. 8) →
+pose of every detection; each stage timed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from daemon.board import Board
+from daemon.detect.detector import Detector
+from daemon.detect.postprocess import Detections
+from daemon.geometry.rbox import rbox_to_corners
+from daemon.markers import MarkerDetector, RoiView, locate_roi, warp_roi
+from daemon.pose import Pose, camera_height_mm, metric_pose, paper_pose, roi_to_image
+
+PoseMethod = Literal["metric", "paper"]
+STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
+
+
+@dataclass
+class PerceptionResult:
+    """What one frame gave: where the ROI is, the detections (ROI px), their poses, and stage timings."""
+
+    view: RoiView | None
+    roi: np.ndarray | None
+    detections: Detections
+    poses: list[Pose]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def outlines_px(self) -> np.ndarray:
+        """Each detection's corners in camera pixels (N, 4, 2), through the inverse homography."""
+        if self.view is None or not len(self.detections):
+            return np.zeros((0, 4, 2))
+        H_inv = np.linalg.inv(self.view.H)
+        return np.stack([roi_to_image(H_inv, q) for q in rbox_to_corners(self.detections.boxes)])
+
+
+class Perception:
+    """Turns an RGB-D frame into detections with poses."""
+
+    def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
+                 fallback_height_mm: float = 20.0, dist: np.ndarray | None = None) -> None:
+        self.board = board
+        self.detector = detector
+        self.size = detector.size
+        self.markers = MarkerDetector(board)
+        self.pose_method = pose_method
+        self.fallback_height_mm = fallback_height_mm
+        self.dist = dist
+        c = board.roi_centres_mm()
+        self.mm_per_px = float(np.linalg.norm(c[1] - c[0])) / self.size
+
+    def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray) -> PerceptionResult:
+        """Run the whole pipeline on one frame; an unresolved ROI gives no detections."""
+        t0 = time.perf_counter()
+        view = locate_roi(self.markers, color, K, self.dist, self.size)
+        t1 = time.perf_counter()
+        timings = {"markers": (t1 - t0) * 1e3}
+        if view is None or view.pose is None:
+            timings.update(warp=0.0, infer=0.0, decode_nms=0.0, pose=0.0, total=timings["markers"])
+            return PerceptionResult(view, None, Detections.empty(), [], timings)
+        roi = warp_roi(color, view.H, self.size)
+        t2 = time.perf_counter()
+        loc, conf = self.detector.infer(roi)
+        t3 = time.perf_counter()
+        det = self.detector.decode(loc, conf)
+        t4 = time.perf_counter()
+        poses = self._poses(det, view, depth, K)
+        t5 = time.perf_counter()
+        timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2) * 1e3, decode_nms=(t4 - t3) * 1e3,
+                       pose=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3)
+        return PerceptionResult(view, roi, det, poses, timings)
+
+    def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:
+        H_inv = np.linalg.inv(view.H)
+        assert view.pose is not None
+        if self.pose_method == "paper":
+            h_c = camera_height_mm(view.pose)
+            return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
+        return [metric_pose(b, H_inv, depth, K, view.pose, others=np.delete(det.boxes, k, axis=0),
+                            fallback_height_mm=self.fallback_height_mm) for k, b in enumerate(det.boxes)]

@@ -1,0 +1,160 @@
+"""Detector lifecycle: a tiny training run, export to ONNX fp32 + int8, the runtime's checks, decoding."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.detect.detector import Detector
+from daemon.detect.encoding import VARIANCES, encode
+from daemon.detect.model_card import ModelError, card_path
+from daemon.detect.postprocess import postprocess
+from daemon.detect.priors import PriorConfig, make_priors, match_priors
+from tools.synth.generate import generate
+
+torch = pytest.importorskip("torch", reason="the train extra (PyTorch) is not installed")
+
+from tools.cli import main as cli  # noqa: E402
+from tools.train.trainer import TrainConfig, load_checkpoint, predict, train  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A 12-frame recording, a width-8 model trained on it for 3 epochs, exported fp32 + int8."""
+    root = tmp_path_factory.mktemp("detector")
+    data = root / "data"
+    generate(data, 12, seed=4, preset="paper", progress=False)
+    cfg = TrainConfig(data=[str(data)], out=str(root / "run"), width=8, epochs=3, batch_size=4, lr=3e-3,
+                      val_fraction=0.2, seed=1)
+    best = train(cfg)
+    assert cli(["export", "--checkpoint", str(best), "--out", str(root / "models" / "tiny"), "--calib", str(data),
+                "--calib-images", "8"]) == 0
+    return {"data": data, "run": root / "run", "best": best, "fp32": root / "models" / "tiny.onnx",
+            "int8": root / "models" / "tiny.int8.onnx"}
+
+
+def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) -> None:
+    history = json.loads((tiny["run"] / "history.json").read_text())
+    assert len(history) == 3
+    first, last = history[0], history[-1]
+    assert last["train_conf"] + last["train_loc"] < first["train_conf"] + first["train_loc"]
+    assert (tiny["run"] / "learning_curves.png").stat().st_size > 5000
+    assert (tiny["run"] / "last.pt").is_file() and tiny["best"].is_file()
+
+
+def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
+    model, _ = load_checkpoint(tiny["best"])
+    roi = np.random.default_rng(0).integers(0, 255, (300, 300, 3), dtype=np.uint8)
+    loc_t, conf_t = predict(model, roi)
+    fp32, int8 = Detector(tiny["fp32"]), Detector(tiny["int8"])
+    loc_o, conf_o = fp32.infer(roi)
+    np.testing.assert_allclose(loc_o, loc_t, atol=1e-3)
+    np.testing.assert_allclose(conf_o, conf_t, atol=1e-3)
+    assert int8.card.precision == "int8" and fp32.card.precision == "fp32"
+    import onnx
+
+    graph = onnx.load(str(tiny["int8"])).graph
+    assert sum(n.op_type == "QuantizeLinear" for n in graph.node) > 5
+    weights = [i for i in graph.initializer if len(i.dims) == 4]
+    assert weights and all(w.data_type == onnx.TensorProto.INT8 for w in weights)  # per-channel int8 weights
+    loc_q, conf_q = int8.infer(roi)
+    assert loc_q.shape == loc_o.shape and conf_q.shape == conf_o.shape
+    assert np.corrcoef(conf_q[:, 1] - conf_q[:, 0], conf_o[:, 1] - conf_o[:, 0])[0, 1] > 0.9
+
+
+def _copy_model(src: Path, dst: Path) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    (dst / src.name).write_bytes(src.read_bytes())
+    card_path(dst / src.name).write_text(card_path(src).read_text())
+    return dst / src.name
+
+
+def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="model file missing"):
+        Detector(tmp_path / "none.onnx")
+    model = _copy_model(tiny["fp32"], tmp_path / "a")
+    card_path(model).unlink()
+    with pytest.raises(ModelError, match="card missing"):
+        Detector(model)
+    model = _copy_model(tiny["fp32"], tmp_path / "b")
+    data = bytearray(model.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    model.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="sha256"):
+        Detector(model)
+    model = _copy_model(tiny["fp32"], tmp_path / "c")
+    card = json.loads(card_path(model).read_text())
+    card["priors"]["angle_step_deg"] = 30.0
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="priors"):
+        Detector(model)
+    card["priors"]["angle_step_deg"] = 7.0
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="priors: angle_step_deg must divide 180"):
+        Detector(model)
+    card_path(model).write_text("{not json")
+    with pytest.raises(ModelError, match="not a readable JSON"):
+        Detector(model)
+    card["priors"]["angle_step_deg"] = 20.0
+    card["colour"] = "blue"
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="colour: unknown key"):
+        Detector(model)
+    model = _copy_model(tiny["fp32"], tmp_path / "d")
+    card = json.loads(card_path(model).read_text())
+    card["input_size_px"] = 320
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="input shape"):
+        Detector(model)
+
+
+def test_postprocess_recovers_boxes_from_ideal_outputs() -> None:
+    """Offsets encoding the true boxes at the matched priors and confident logits there: NMS keeps one each."""
+    cfg = PriorConfig.shipped()
+    priors = make_priors(cfg)
+    gt = np.array([[100.0, 120.0, 74.0, 19.0, 33.0], [200.0, 180.0, 70.0, 17.0, 120.0], [150, 150, 72, 18, 125]])
+    matched, _ = match_priors(priors, gt)
+    pos = matched >= 0
+    loc = np.zeros((len(priors), 5), np.float32)
+    loc[pos] = encode(gt[matched[pos]], priors[pos], VARIANCES)
+    logits = np.zeros((len(priors), 2), np.float32)
+    logits[:, 0] = 5.0
+    logits[pos, 1] = 10.0
+    det = postprocess(loc, logits, priors, VARIANCES, score_threshold=0.5, nms_iou=0.3)
+    assert len(det) == 3
+    order = np.argsort(det.boxes[:, 0])
+    np.testing.assert_allclose(det.boxes[order], gt[np.argsort(gt[:, 0])], atol=1e-4)
+    assert np.all(det.class_ids == 1) and np.all(det.scores > 0.99)
+
+
+def test_runtime_never_imports_torch() -> None:
+    code = ("import sys, daemon.detect.detector, daemon.pose, daemon.markers, daemon.camera.replay; "
+            "sys.exit('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    plots = tmp_path / "plots"
+    assert cli(["eval", "--dataset", str(tiny["data"]), "--model", str(tiny["int8"]), "--json", str(out),
+                "--plots", str(plots), "--annotate", "2", "--score-threshold", "0.2", "--update-card"]) == 0
+    report = json.loads(out.read_text())
+    assert set(report) >= {"frames", "objects", "difficult", "detections", "ap11", "ap11_polygon_iou50", "pose",
+                           "model", "pose_method"}
+    assert report["frames"] == 12 and report["pose_method"] == "metric"
+    assert sorted(report["ap11"]) == [f"0.{i}" for i in range(1, 10)]
+    assert (plots / "pr_curves.png").is_file() and len(list(plots.glob("detections_*.png"))) == 2
+    card = json.loads(card_path(tiny["int8"]).read_text())
+    assert card["metrics"]["data/metric"]["frames"] == 12
+    Detector(tiny["int8"])  # recording metrics does not invalidate the model
+
+
+def test_eval_command_reports_a_bad_model_clearly(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli(["eval", "--dataset", str(tmp_path), "--model", str(tmp_path / "x.onnx"),
+                "--json", str(tmp_path / "o.json")]) == 1
+    assert "model file missing" in capsys.readouterr().err

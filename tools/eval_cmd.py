@@ -1,0 +1,137 @@
+"""Evaluate a model on a labelled recording (``binpick eval``): FORMATS.md §3 JSON, PR curves, annotated frames.
+
+Runs the whole pipeline per frame (markers → ROI → detector → pose) exactly as the daemon does; frames whose
+markers cannot be resolved count their objects as missed. A ``.rbox`` image set gets a detection-only
+evaluation (its ``pose`` block has ``matched: 0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rboxes
+from daemon.detect.detector import Detector
+from daemon.detect.model_card import ModelError, card_path, load_card, write_card
+from daemon.perception import Perception
+from daemon.recording import Recording, RecordingError
+from tools.evaluation.ap import EvalFrame
+from tools.evaluation.report import build_report, evaluate, plot_pr_curves, pr_curves, write_report
+from tools.labels.rbox_set import read_rbox_set
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, help="a labelled recording or a .rbox image set")
+    parser.add_argument("--model", default="models/binpick-pens.int8.onnx", help="ONNX model with its card")
+    parser.add_argument("--json", required=True, help="where to write the FORMATS.md §3 report")
+    parser.add_argument("--pose-method", choices=("metric", "paper"), default="metric")
+    parser.add_argument("--plots", help="folder for the PR curves and annotated detections")
+    parser.add_argument("--annotate", type=int, default=6, help="annotated frames written with --plots")
+    parser.add_argument("--score-threshold", type=float, help="override the card's operating threshold")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
+
+
+def _figure(roi: np.ndarray, frame: EvalFrame, label: str) -> np.ndarray:
+    """ROI ×2: ground truth (yellow), detections (green true / red false positive at ArIoU 0.5), scores."""
+    from tools.evaluation.ap import ariou180, match_frame
+
+    m = match_frame(frame.det_boxes, frame.det_scores, frame.gt_boxes, frame.gt_difficult, ariou180, 0.5)
+    img = draw_rboxes(roi, frame.gt_boxes, color=YELLOW, scale=2.0)
+    det = scale_rboxes(frame.det_boxes, 2.0)
+    for ok in (True, False):
+        pick = m.tp.astype(bool) == ok
+        img = draw_rboxes(img, det[pick], color=GREEN if ok else RED, thickness=2,
+                          labels=[f"{s:.2f}" for s in frame.det_scores[pick]])
+    put_label(img, label, (8, 20), size=0.5)
+    return img
+
+
+def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
+                      ) -> tuple[list[EvalFrame], dict[str, list[float]]]:
+    rec = Recording(args.dataset)
+    perception = Perception(rec.info.board, detector, pose_method=args.pose_method, dist=rec.info.camera.dist)
+    frames, timings = [], {}
+    labelled = [i for i in rec.indices if "objects" in rec.read_meta(i)]
+    for n, i in enumerate(tqdm(labelled, desc="eval", unit="frame", disable=None)):
+        f = rec.read(i)
+        objs = f.objects or []
+        result = perception.process(f.color, f.depth, f.K)
+        for k, v in result.timings_ms.items():
+            timings.setdefault(k, []).append(v)
+        gt_pos = np.array([o.position_mm for o in objs], float).reshape(-1, 3) if objs else np.zeros((0, 3))
+        ef = EvalFrame(result.detections.boxes, result.detections.scores,
+                       np.array([o.rbox for o in objs], float).reshape(-1, 5),
+                       np.array([o.difficult for o in objs], bool), det_classes=result.detections.class_ids,
+                       gt_classes=np.ones(len(objs), np.int64),
+                       det_position_mm=np.array([p.position_mm for p in result.poses], float).reshape(-1, 3),
+                       det_yaw_deg=np.array([p.yaw_deg for p in result.poses], float),
+                       gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float))
+        frames.append(ef)
+        if plots is not None and n < args.annotate and result.roi is not None:
+            cv2.imwrite(str(plots / f"detections_{i:06d}.png"), _figure(result.roi, ef, f"frame {i}"))
+    return frames, timings
+
+
+def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None) -> list[EvalFrame]:
+    rs = read_rbox_set(args.dataset)
+    frames = []
+    for n, item in enumerate(tqdm(rs.images, desc="eval", unit="image", disable=None)):
+        roi = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+        if roi is None or roi.shape[:2] != (detector.size, detector.size):
+            raise ValueError(f"{item.image}: expected a {detector.size}x{detector.size} ROI image")
+        det = detector.detect(roi)
+        ef = EvalFrame(det.boxes, det.scores, item.boxes, np.zeros(len(item.boxes), bool),
+                       det_classes=det.class_ids, gt_classes=item.class_ids)
+        frames.append(ef)
+        if plots is not None and n < args.annotate:
+            cv2.imwrite(str(plots / f"detections_{item.image.stem}.png"), _figure(roi, ef, item.image.name))
+    return frames
+
+
+def main(args: argparse.Namespace) -> int:
+    plots = Path(args.plots) if args.plots else None
+    if plots is not None:
+        plots.mkdir(parents=True, exist_ok=True)
+    try:
+        detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold)
+        is_recording = (Path(args.dataset) / "recording.json").is_file()
+        if is_recording:
+            frames, timings = _recording_frames(args, detector, plots)
+        else:
+            frames, timings = _rbox_frames(args, detector, plots), {}
+    except (ModelError, RecordingError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    evaluation = evaluate(frames)
+    report = build_report(evaluation, model=str(args.model), pose_method=args.pose_method if is_recording else "none")
+    report["score_threshold"] = detector.score_threshold
+    if timings:
+        report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
+    write_report(args.json, report)
+    if plots is not None:
+        plot_pr_curves(pr_curves(evaluation), plots / "pr_curves.png")
+    ap = report["ap11"]
+    pose = report["pose"]
+    print(f"{report['frames']} frames, {report['objects']} objects ({report['difficult']} difficult), "
+          f"{report['detections']} detections")
+    print("AP11 " + "  ".join(f"{t}: {ap[t]:.3f}" for t in ("0.1", "0.3", "0.5", "0.7", "0.9"))
+          + f"  | polygon IoU 0.5: {report['ap11_polygon_iou50']:.3f}")
+    if pose["matched"]:
+        pe, oe = pose["position_error_mm"], pose["orientation_error_deg"]
+        print(f"pose ({args.pose_method}, {pose['matched']} matched): position mean {pe['mean']:.2f} / max "
+              f"{pe['max']:.2f} mm, |h| {pose['axis_abs_error_mm']['h']:.2f} mm, yaw mean {oe['mean']:.2f}°, "
+              f"90° swaps {pose['swapped_90']}")
+    print(f"report: {args.json}" + (f"; plots: {plots}" if plots else ""))
+    if args.update_card:
+        path = card_path(args.model)
+        card = load_card(path)
+        key = f"{Path(args.dataset).name}/{report['pose_method']}"
+        write_card(dataclasses.replace(card, metrics={**card.metrics, key: report}), path)
+    return 0

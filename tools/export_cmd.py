@@ -1,0 +1,53 @@
+"""Export a trained checkpoint to ONNX (backbone + heads), fp32 and int8, each with its model card.
+
+int8 is calibrated on ROI crops of ``--calib`` (a recording or ``.rbox`` set). Writes ``OUT.onnx`` +
+``OUT.json`` (fp32) and ``OUT.int8.onnx`` + ``OUT.int8.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a training checkpoint (best.pt)")
+    parser.add_argument("--out", required=True, help="output path without suffix, e.g. models/binpick-pens")
+    parser.add_argument("--calib", nargs="*", default=[], help="ROI data for int8 calibration (omit: fp32 only)")
+    parser.add_argument("--calib-images", type=int, default=128, help="calibration images (default 128)")
+    parser.add_argument("--name", help="model name in the card (default: the output file name)")
+    parser.add_argument("--score-threshold", type=float, default=0.5, help="operating confidence threshold")
+    parser.add_argument("--nms-iou", type=float, default=0.3, help="rotated-NMS IoU threshold")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        from tools.train.data import load_datasets
+        from tools.train.export import calibration_images, export_onnx, quantize_int8, write_model
+        from tools.train.trainer import load_checkpoint
+    except ImportError as e:
+        print(f"error: export needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
+        return 1
+    ck = Path(args.checkpoint)
+    if not ck.is_file():
+        print(f"error: {ck}: checkpoint not found", file=sys.stderr)
+        return 1
+    model, meta = load_checkpoint(ck)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    size = int(meta["priors"]["image_size"])
+    name = args.name or out.name
+    fp32 = out.with_suffix(".onnx")
+    export_onnx(model, fp32, size)
+    write_model(fp32, name=name, precision="fp32", meta=meta, score_threshold=args.score_threshold,
+                nms_iou=args.nms_iou)
+    print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
+    if args.calib:
+        samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]))
+        int8 = out.with_name(out.name + ".int8.onnx")
+        quantize_int8(fp32, int8, calibration_images(samples, args.calib_images))
+        write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, score_threshold=args.score_threshold,
+                    nms_iou=args.nms_iou)
+        print(f"wrote {int8} ({int8.stat().st_size / 1e6:.1f} MB) and its card")
+    return 0

@@ -1,0 +1,222 @@
+"""Training data: ROI images with rotated boxes from recordings or ``.rbox`` sets, augmentation, prior targets.
+
+Augmentations move the boxes exactly with the pixels (ROI pixel centres sit at integer coordinates, so a flip
+maps x → S − 1 − x and turns a CCW-on-screen angle a into −a; a quarter turn counter-clockwise maps (x, y) →
+(y, S − 1 − x) and adds 90°), plus photometric changes that leave the boxes alone.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from daemon.detect.encoding import encode
+from daemon.detect.priors import match_priors
+from daemon.geometry.rbox import normalize_rbox
+from daemon.markers import MarkerDetector, locate_roi, warp_roi
+from daemon.recording import Recording
+from tools.labels.rbox_set import read_rbox_set
+
+
+@dataclass
+class RoiSample:
+    """One ROI image (BGR uint8, S×S) with its boxes, 1-based class ids and difficult flags."""
+
+    image: np.ndarray
+    boxes: np.ndarray
+    classes: np.ndarray
+    difficult: np.ndarray
+    source: str
+
+
+def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSample]:
+    """ROI samples of a recording's labelled frames, warped from the markers found in each frame."""
+    rec = Recording(path)
+    detector = MarkerDetector(rec.info.board)
+    scale = np.array([size / rec.info.roi_size_px] * 4 + [1.0])
+    out = []
+    for i in tqdm(rec.indices, desc=f"load {path.name}", unit="frame", disable=None):
+        frame = rec.read(i)
+        if frame.objects is None:
+            continue
+        view = locate_roi(detector, frame.color, frame.K, rec.info.camera.dist, size)
+        if view is None:
+            continue
+        for o in frame.objects:
+            if o.class_name not in class_names:
+                class_names.append(o.class_name)
+        boxes = np.array([o.rbox for o in frame.objects], dtype=np.float64).reshape(-1, 5) * scale
+        out.append(RoiSample(warp_roi(frame.color, view.H, size), boxes,
+                             np.array([class_names.index(o.class_name) + 1 for o in frame.objects], np.int64),
+                             np.array([o.difficult for o in frame.objects], bool), f"{path}#{i}"))
+    return out
+
+
+def load_rbox_images(path: Path, size: int, class_names: list[str]) -> list[RoiSample]:
+    """ROI samples of a ``.rbox`` image set (resized to ``size`` if needed); its class ids are mapped by name."""
+    rs = read_rbox_set(path)
+    names = rs.classes or ["pen"]
+    out = []
+    for item in tqdm(rs.images, desc=f"load {path.name}", unit="image", disable=None):
+        img = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"{item.image}: not a readable image")
+        boxes = item.boxes.astype(np.float64).copy()
+        if img.shape[:2] != (size, size):
+            sx, sy = size / img.shape[1], size / img.shape[0]
+            img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+            boxes = _scale_boxes(boxes, sx, sy)
+        ids = []
+        for c in item.class_ids:
+            name = names[int(c) - 1] if 1 <= int(c) <= len(names) else str(int(c))
+            if name not in class_names:
+                class_names.append(name)
+            ids.append(class_names.index(name) + 1)
+        out.append(RoiSample(img, boxes, np.array(ids, np.int64), np.zeros(len(boxes), bool), str(item.image)))
+    return out
+
+
+def _scale_boxes(boxes: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Boxes under an anisotropic image scaling (exact for sx == sy; corner-fit otherwise)."""
+    if np.isclose(sx, sy):
+        out = boxes.copy()
+        out[:, :4] *= sx
+        return out
+    a = np.deg2rad(boxes[:, 4])
+    u = np.stack([np.cos(a) * sx, -np.sin(a) * sy], axis=1) * boxes[:, 2:3]
+    v = np.stack([np.sin(a) * sx, np.cos(a) * sy], axis=1) * boxes[:, 3:4]
+    out = np.c_[boxes[:, 0] * sx, boxes[:, 1] * sy, np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1),
+                np.degrees(np.arctan2(-u[:, 1], u[:, 0]))]
+    return normalize_rbox(out)
+
+
+def load_datasets(paths: Sequence[Path], size: int, class_names: list[str] | None = None
+                  ) -> tuple[list[RoiSample], list[str]]:
+    """All samples of recordings and ``.rbox`` sets; class names in order of first appearance (or given)."""
+    names = list(class_names or [])
+    samples: list[RoiSample] = []
+    for p in paths:
+        p = Path(p)
+        if (p / "recording.json").is_file():
+            samples += load_recording(p, size, names)
+        else:
+            samples += load_rbox_images(p, size, names)
+    if not samples:
+        raise ValueError(f"no labelled images in {', '.join(map(str, paths))}")
+    return samples, names or ["pen"]
+
+
+def flip_horizontal(image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror left-right: x → S − 1 − x, angle → −angle."""
+    out = boxes.copy()
+    out[:, 0] = image.shape[1] - 1 - boxes[:, 0]
+    out[:, 4] = np.mod(-boxes[:, 4], 180.0)
+    return image[:, ::-1], normalize_rbox(out)
+
+
+def rotate_quarter(image: np.ndarray, boxes: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Turn ``k`` quarter turns counter-clockwise on screen: (x, y) → (y, S − 1 − x), angle + 90° each."""
+    out = boxes.copy()
+    for _ in range(k % 4):
+        x, y = out[:, 0].copy(), out[:, 1].copy()
+        out[:, 0], out[:, 1] = y, image.shape[1] - 1 - x
+        out[:, 4] += 90.0
+        image = np.rot90(image)
+    return image, normalize_rbox(out)
+
+
+def scale_shift(image: np.ndarray, boxes: np.ndarray, scale: float, shift: tuple[float, float]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Zoom about the image centre and translate (edges replicated), boxes moved alike."""
+    s = image.shape[0]
+    c = (s - 1) / 2
+    M = np.array([[scale, 0, (1 - scale) * c + shift[0]], [0, scale, (1 - scale) * c + shift[1]]])
+    img = cv2.warpAffine(image, M, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = boxes.copy()
+    out[:, :2] = boxes[:, :2] * scale + M[:, 2]
+    out[:, 2:4] *= scale
+    return img, out
+
+
+def photometric(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
+    """Colour, brightness, contrast, hue, blur and noise changes, as between cameras, lights and cells."""
+    img = image.astype(np.float32)
+    img = img * rng.uniform(0.85, 1.15, 3).astype(np.float32)  # white balance
+    mean = img.mean()
+    img = (img - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)
+    if rng.random() < 0.3:
+        hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_BGR2HSV)
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + rng.integers(-12, 13)) % 180).astype(np.uint8)
+        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR).astype(np.float32)
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
+    img += rng.normal(0, rng.uniform(0, 6), img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def augment(rng: np.random.Generator, sample: RoiSample) -> tuple[np.ndarray, np.ndarray]:
+    """A randomly transformed copy of the sample's image and boxes."""
+    img, boxes = sample.image, sample.boxes
+    img, boxes = rotate_quarter(img, boxes, int(rng.integers(4)))
+    if rng.random() < 0.5:
+        img, boxes = flip_horizontal(img, boxes)
+    if rng.random() < 0.5:
+        img, boxes = scale_shift(img, boxes, rng.uniform(0.9, 1.12), tuple(rng.uniform(-8, 8, 2)))
+    return photometric(rng, np.ascontiguousarray(img)), boxes
+
+
+def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, difficult: np.ndarray,
+            variances: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-prior labels (class id, 0 background, −1 ignore) and encoded box offsets for one image."""
+    labels = np.zeros(len(priors), np.int64)
+    loc = np.zeros((len(priors), 5), np.float32)
+    if len(boxes) == 0:
+        return labels, loc
+    matched, _ = match_priors(priors, boxes, ignore=difficult)
+    pos = matched >= 0
+    labels[pos] = classes[matched[pos]]
+    labels[matched == -2] = -1
+    loc[pos] = encode(boxes[matched[pos]], priors[pos], variances)
+    return labels, loc
+
+
+def to_tensor_layout(images: list[np.ndarray]) -> np.ndarray:
+    """Stack BGR uint8 images into the network's NCHW float32 input (0..255; normalised inside the model)."""
+    return np.ascontiguousarray(np.stack(images).transpose(0, 3, 1, 2), dtype=np.float32)
+
+
+def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[float], batch_size: int,
+            rng: np.random.Generator, *, train: bool = True, prefetch: int = 3
+            ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(images, labels, loc targets) batches, prepared in a background thread while the network trains."""
+    order = rng.permutation(len(samples)) if train else np.arange(len(samples))
+    chunks = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
+    seeds = rng.integers(2**31, size=len(chunks))
+    q: queue.Queue = queue.Queue(maxsize=prefetch)
+
+    def work() -> None:
+        for chunk, seed in zip(chunks, seeds, strict=True):
+            r = np.random.default_rng(int(seed))
+            imgs, labs, locs = [], [], []
+            for i in chunk:
+                s = samples[i]
+                img, boxes = augment(r, s) if train else (s.image, s.boxes)
+                lab, loc = targets(priors, boxes, s.classes, s.difficult, variances)
+                imgs.append(img)
+                labs.append(lab)
+                locs.append(loc)
+            q.put((to_tensor_layout(imgs), np.stack(labs), np.stack(locs)))
+        q.put(None)
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+    while (item := q.get()) is not None:
+        yield item
+    thread.join()

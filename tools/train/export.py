@@ -1,0 +1,89 @@
+"""Export a trained checkpoint: ONNX with backbone + heads only, optional int8 (QDQ, U8S8), and its model card.
+
+int8 follows DESIGN.md: ``quant_pre_process`` then ``quantize_static`` with per-channel int8 weights and
+**uint8 activations** (U8S8: every convolution fuses into QLinearConv; the S8S8 default runs slower than
+fp32), calibrated on real ROI crops. Prior decoding and NMS stay out of the graph (NumPy at run time).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization.shape_inference import quant_pre_process
+
+from daemon.detect.model_card import ModelCard, card_path, sha256_file, write_card
+from daemon.detect.priors import PriorConfig
+from tools.train.data import RoiSample, to_tensor_layout
+from tools.train.network import DRBoxNet
+
+OPSET = 17
+
+
+def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
+    """Write the fp32 graph: input ``image`` (1, 3, S, S) BGR 0..255, outputs ``loc`` and ``conf``."""
+    model.eval()
+    dummy = torch.zeros(1, 3, size, size)
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        # the TorchScript exporter is deprecated but needs no onnxscript, and exports this plain CNN exactly
+        warnings.simplefilter("ignore", DeprecationWarning)
+        tmp_path = Path(tmp) / path.name
+        torch.onnx.export(model, (dummy,), str(tmp_path), input_names=["image"], output_names=["loc", "conf"],
+                          opset_version=OPSET, dynamo=False)
+        path.write_bytes(tmp_path.read_bytes())
+
+
+class _RoiReader(CalibrationDataReader):
+    """Feeds calibration ROI images to the quantiser one at a time."""
+
+    def __init__(self, images: list[np.ndarray]) -> None:
+        self._it: Iterator[np.ndarray] = iter(images)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        img = next(self._it, None)
+        return None if img is None else {"image": to_tensor_layout([img])}
+
+
+def quantize_int8(fp32_path: Path, int8_path: Path, calibration: list[np.ndarray]) -> None:
+    """Static int8 quantisation (QDQ, per-channel weights, uint8 activations) calibrated on ROI images."""
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+        out = Path(tmp) / "int8.onnx"
+        quantize_static(str(pre), str(out), _RoiReader(calibration), quant_format=QuantFormat.QDQ,
+                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.Percentile,
+                        extra_options={"CalibPercentile": 99.999})
+        int8_path.write_bytes(out.read_bytes())
+
+
+def calibration_images(samples: list[RoiSample], count: int, seed: int = 0) -> list[np.ndarray]:
+    """A reproducible random subset of ROI images for calibration."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(samples), size=min(count, len(samples)), replace=False)
+    return [samples[i].image for i in idx]
+
+
+def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], score_threshold: float,
+                nms_iou: float) -> ModelCard:
+    """Write the card of an exported ONNX file (sha256 of the file as written)."""
+    cfg = meta["config"]
+    card = ModelCard(
+        name=name, file=path.name, sha256=sha256_file(path), precision=precision,  # type: ignore[arg-type]
+        backbone=meta["backbone"], priors=PriorConfig(**meta["priors"]), classes=list(meta["classes"]),
+        input_size_px=int(meta["priors"]["image_size"]), score_threshold=score_threshold, nms_iou=nms_iou,
+        gflops=round(float(meta["gflops"]), 3),
+        training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
+                  "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
+                  "lr": cfg["lr"], "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
+                  "history_last": meta["history"][-1] if meta["history"] else {}},
+    )
+    write_card(card, card_path(path))
+    return card
+

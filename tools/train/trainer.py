@@ -1,0 +1,212 @@
+"""The training loop: Adam with cosine decay, per-epoch validation (loss and AP11), checkpoints, learning curves.
+
+Checkpoints (``last.pt`` every epoch, ``best.pt`` at the best validation AP) are written atomically and hold
+everything needed to resume or export: weights, optimiser, history, classes, priors, and the command line.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from daemon.atomic import write_json_atomic
+from daemon.detect.encoding import VARIANCES
+from daemon.detect.postprocess import postprocess
+from daemon.detect.priors import PriorConfig, make_priors
+from tools.evaluation.ap import EvalFrame, average_precision
+from tools.plots import line_plot
+from tools.train.data import RoiSample, batches, load_datasets, to_tensor_layout
+from tools.train.loss import multibox_loss
+from tools.train.network import DRBoxNet, count_macs
+
+
+@dataclass
+class TrainConfig:
+    """What to train on and how."""
+
+    data: list[str]
+    out: str
+    val: list[str] = field(default_factory=list)
+    """Validation sets; empty: hold out ``val_fraction`` of the training images."""
+    val_fraction: float = 0.05
+    backbone: str = "compact"
+    width: int = 32
+    priors: PriorConfig = field(default_factory=PriorConfig.shipped)
+    epochs: int = 12
+    batch_size: int = 16
+    lr: float = 1e-3
+    seed: int = 0
+    threads: int = 2
+    max_minutes: float | None = None
+    """Stop after the epoch during which this much time has passed (the schedule still decays to the end)."""
+    command: str = ""
+
+
+@dataclass
+class EpochStats:
+    epoch: int
+    seconds: float
+    train_conf: float
+    train_loc: float
+    val_conf: float
+    val_loc: float
+    val_ap50: float
+    val_ap70: float
+
+
+def _seed_all(seed: int) -> np.random.Generator:
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def split(samples: list[RoiSample], fraction: float, rng: np.random.Generator) -> tuple[list, list]:
+    """Random train / validation split with at least one validation image."""
+    order = rng.permutation(len(samples))
+    n_val = max(1, round(fraction * len(samples)))
+    return [samples[i] for i in order[n_val:]], [samples[i] for i in order[:n_val]]
+
+
+def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
+                  score_threshold: float = 0.05) -> tuple[float, float, float, float]:
+    """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
+    model.eval()
+    frames: list[EvalFrame] = []
+    conf_sum = loc_sum = 0.0
+    n = 0
+    with torch.no_grad():
+        for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
+                                          train=False):
+            loc_p, conf_p = model(torch.from_numpy(imgs))
+            c, loc_l = multibox_loss(loc_p, conf_p, torch.from_numpy(locs), torch.from_numpy(labels))
+            conf_sum += float(c) * len(imgs)
+            loc_sum += float(loc_l) * len(imgs)
+            for k in range(len(imgs)):
+                s = samples[n + k]
+                det = postprocess(loc_p[k].numpy(), conf_p[k].numpy(), priors, VARIANCES,
+                                  score_threshold=score_threshold, nms_iou=0.3)
+                frames.append(EvalFrame(det.boxes, det.scores, s.boxes, s.difficult, det_classes=det.class_ids,
+                                        gt_classes=s.classes))
+            n += len(imgs)
+    model.train()
+    ap50 = average_precision(frames, 0.5).ap
+    ap70 = average_precision(frames, 0.7).ap
+    return conf_sum / max(n, 1), loc_sum / max(n, 1), ap50, ap70
+
+
+def plot_learning_curves(history: list[EpochStats], out_png: Path) -> None:
+    """The paper's Figure 4: total, confidence and location loss per epoch (training and validation)."""
+    e = np.array([h.epoch for h in history], float)
+    tc, tl = np.array([h.train_conf for h in history]), np.array([h.train_loc for h in history])
+    vc, vl = np.array([h.val_conf for h in history]), np.array([h.val_loc for h in history])
+    line_plot({"train total": (e, tc + tl), "train confidence": (e, tc), "train location": (e, tl),
+               "val total": (e, vc + vl), "val confidence": (e, vc), "val location": (e, vl)}, out_png,
+              title="Learning curves (focal confidence + smooth-L1 location loss)", xlabel="epoch",
+              ylabel="loss per positive", legend="upper right")
+
+
+def _save(path: Path, payload: dict[str, Any]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: TrainConfig, resume: str | None = None) -> Path:
+    """Train; returns the path of the best checkpoint."""
+    torch.set_num_threads(cfg.threads)
+    rng = _seed_all(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    size = cfg.priors.image_size
+    samples, classes = load_datasets([Path(p) for p in cfg.data], size)
+    if cfg.val:
+        train_set = samples
+        val_set, classes = load_datasets([Path(p) for p in cfg.val], size, classes)
+    else:
+        train_set, val_set = split(samples, cfg.val_fraction, rng)
+    priors = make_priors(cfg.priors)
+    per_level = [len(level) * len(cfg.priors.angles()) for level in cfg.priors.sizes]
+    model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    steps_per_epoch = (len(train_set) + cfg.batch_size - 1) // cfg.batch_size
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
+                                                pct_start=0.08, anneal_strategy="cos")
+    history: list[EpochStats] = []
+    start_epoch, best_ap = 1, -1.0
+    if resume:
+        ck = torch.load(resume, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        history = [EpochStats(**h) for h in ck["history"]]
+        start_epoch, best_ap = ck["epoch"] + 1, ck["best_ap"]
+        rng = np.random.default_rng([cfg.seed, start_epoch])
+    gflops = 2 * count_macs(model, size) / 1e9
+    print(f"training {cfg.backbone} ({gflops:.2f} GFLOP, {sum(p.numel() for p in model.parameters()):,} weights) "
+          f"on {len(train_set)} ROI images, validating on {len(val_set)}; {len(priors):,} priors; "
+          f"classes {classes}")
+    began = time.monotonic()
+    model.train()
+    for epoch in range(start_epoch, cfg.epochs + 1):
+        t0 = time.monotonic()
+        sums = np.zeros(2)
+        seen = 0
+        bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng), total=steps_per_epoch,
+                   desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
+        for imgs, labels, locs in bar:
+            loc_p, conf_p = model(torch.from_numpy(imgs))
+            conf_l, loc_l = multibox_loss(loc_p, conf_p, torch.from_numpy(locs), torch.from_numpy(labels))
+            loss = conf_l + loc_l
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            sums += (conf_l.item() * len(imgs), loc_l.item() * len(imgs))
+            seen += len(imgs)
+            bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
+        vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors)
+        stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
+        history.append(stats)
+        print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
+              f"loc {vl:.3f} AP50 {ap50:.3f} AP70 {ap70:.3f} | {stats.seconds:.0f} s", flush=True)
+        improved = ap50 + ap70 > best_ap
+        best_ap = max(best_ap, ap50 + ap70)
+        payload = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                   "epoch": epoch, "best_ap": best_ap, "history": [asdict(h) for h in history],
+                   "classes": classes, "priors": asdict(cfg.priors), "backbone": cfg.backbone, "width": cfg.width,
+                   "config": asdict(cfg), "gflops": gflops, "train_seconds": time.monotonic() - began}
+        _save(out / "last.pt", payload)
+        if improved:
+            _save(out / "best.pt", payload)
+        plot_learning_curves(history, out / "learning_curves.png")
+        write_json_atomic(out / "history.json", [asdict(h) for h in history])
+        if cfg.max_minutes is not None and (time.monotonic() - began) / 60 > cfg.max_minutes:
+            print(f"stopping after epoch {epoch}: the {cfg.max_minutes:g}-minute budget is spent")
+            break
+    print(f"trained in {(time.monotonic() - began) / 60:.1f} min; best checkpoint {out / 'best.pt'}")
+    return out / "best.pt"
+
+
+def load_checkpoint(path: str | Path) -> tuple[DRBoxNet, dict[str, Any]]:
+    """The model of a checkpoint (eval mode) and the checkpoint's metadata."""
+    ck = torch.load(path, weights_only=False, map_location="cpu")
+    priors = PriorConfig(**ck["priors"])
+    per_level = [len(level) * len(priors.angles()) for level in priors.sizes]
+    model = DRBoxNet(per_level, len(ck["classes"]), ck["backbone"], ck["width"])
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, {k: v for k, v in ck.items() if k not in ("model", "optimizer", "scheduler")}
+
+
+def predict(model: DRBoxNet, roi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Raw outputs of the PyTorch model for one ROI (as the ONNX model would give them)."""
+    with torch.no_grad():
+        loc, conf = model(torch.from_numpy(to_tensor_layout([roi])))
+    return loc[0].numpy(), conf[0].numpy()
+

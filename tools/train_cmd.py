@@ -1,0 +1,46 @@
+"""Train a DRBox-v2 detector on recordings and/or ``.rbox`` image sets (``binpick train``; needs ``[train]``).
+
+Shows a progress bar per epoch, validates every epoch (loss, AP11 at ArIoU 0.5/0.7), writes checkpoints
+(``last.pt``, ``best.pt``), ``history.json`` and ``learning_curves.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", nargs="+", required=True, help="recordings or .rbox image sets to train on")
+    parser.add_argument("--val", nargs="*", default=[], help="validation sets (default: hold out 5 %% of --data)")
+    parser.add_argument("--out", required=True, help="output folder for checkpoints and curves")
+    parser.add_argument("--backbone", choices=("compact", "vgg16"), default="compact")
+    parser.add_argument("--width", type=int, default=32, help="channel width of the compact backbone")
+    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--angle-step", type=float, default=20.0, help="prior angle step in degrees")
+    parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this budget")
+    parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        from daemon.detect.priors import PriorConfig
+        from tools.train.trainer import TrainConfig, train
+    except ImportError as e:
+        print(f"error: training needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
+        return 1
+    cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
+                      priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
+                      lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
+                      command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
+    try:
+        train(cfg, resume=args.resume)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
