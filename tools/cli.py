@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("tools.config_cmd", "check a configuration file"),
@@ -42,6 +42,21 @@ def build_parser(configure: Collection[str] | None = None) -> argparse.ArgumentP
         mod.configure(p)
         p.set_defaults(_main=mod.main)
     return parser
+
+
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= ``minimum``, with a clear message otherwise."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.recording import Recording, RecordingError
+from tools.cli import int_at_least
 from tools.labels.annotation import LabelError
 from tools.labels.import_cmd import add_classes_option
 from tools.labels.rbox_set import RboxSetWriter, class_ids
@@ -38,7 +39,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              description="Warp each frame into its ROI and write a .rbox set with the ground truth.")
     roi.add_argument("dir", type=Path, metavar="DIR", help="recording directory with ground truth")
     roi.add_argument("--out", type=Path, required=True, metavar="SET", help="output .rbox set (new or empty folder)")
-    roi.add_argument("--size", type=_roi_size, metavar="S", help="ROI side in pixels (default: the recording's)")
+    roi.add_argument("--size", type=int_at_least(32), metavar="S", help="ROI side in pixels (default: the recording's)")
     add_classes_option(roi)
     roi.set_defaults(_action=_run_roi)
 
@@ -142,13 +143,3 @@ def _run_roi(args: argparse.Namespace) -> int:
         print(f"error: {args.dir}: no frame with ground truth and resolvable markers", file=sys.stderr)
         return 1
     return 0
-
-
-def _roi_size(text: str) -> int:
-    try:
-        size = int(text)
-    except ValueError:
-        size = 0
-    if size < 32:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 32, got {text!r}")
-    return size

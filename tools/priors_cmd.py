@@ -23,6 +23,7 @@ from tqdm import tqdm
 from daemon.atomic import write_json_atomic
 from daemon.detect.priors import PriorConfig, Size, make_priors, match_priors
 from daemon.recording import Recording, RecordingError
+from tools.cli import int_at_least
 from tools.labels.annotation import LabelError
 from tools.labels.rbox_set import read_rbox_set
 
@@ -44,9 +45,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                             "model's (default: fork)")
     sizes.add_argument("--sizes", type=_sizes, metavar="LxW,...",
                        help="prior sizes in ROI px on every stride, e.g. 15x15,90x90 (instead of --preset)")
-    parser.add_argument("--strides", type=_positive_int, nargs="+", metavar="S",
+    parser.add_argument("--strides", type=int_at_least(1), nargs="+", metavar="S",
                         help="feature-map strides for --sizes (default: 4 8)")
-    parser.add_argument("--frames", type=_positive_int, metavar="N", help="use only the first N labelled images")
+    parser.add_argument("--frames", type=int_at_least(1), metavar="N", help="use only the first N labelled images")
     parser.add_argument("--threshold", type=float, default=0.5, help="ArIoU180 matching threshold (default: 0.5)")
     parser.add_argument("--json", type=Path, metavar="OUT", help="also write the table as JSON to OUT")
 
@@ -134,17 +135,6 @@ def _config(args: argparse.Namespace, step: float) -> PriorConfig:
         return PRESETS[args.preset](angle_step_deg=step)
     strides = tuple(args.strides or (4, 8))
     return PriorConfig(strides=strides, sizes=(args.sizes,) * len(strides), angle_step_deg=step)
-
-
-def _positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
 
 
 def _sizes(text: str) -> tuple[Size, ...]:
