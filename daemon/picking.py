@@ -1,0 +1,184 @@
+"""Pick selection (pipeline step 6): which detected objects the robot may pick, and in which order.
+
+An object is pickable when its score is high enough (and its depth was measured, if so configured), its pick
+point lies inside the bin, it is not on the avoid list (recently reported as a failed pick), and both fingers
+of the gripper have room to go down beside it: the depth under each finger's footprint lies below the
+fingertips.
+The outcome distinguishes *picks available*, *objects seen but none pickable* and *bin empty*.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from daemon.markers import BoardPose
+from daemon.pose import Pose
+
+Order = Literal["highest", "score", "nearest"]
+
+
+class Outcome(enum.Enum):
+    """What the bin offers this cycle."""
+
+    PICKS_AVAILABLE = "picks_available"
+    NONE_PICKABLE = "none_pickable"
+    BIN_EMPTY = "bin_empty"
+
+
+@dataclass(frozen=True)
+class Gripper:
+    """A parallel gripper closing across the part: finger footprint and opening, in mm."""
+
+    finger_length_mm: float = 20.0
+    """Finger size along the part's long axis."""
+    finger_width_mm: float = 10.0
+    """Finger size across the part."""
+    opening_mm: float = 45.0
+    """Distance between the fingers' inner faces when open."""
+    grasp_depth_mm: float = 10.0
+    """How far below the part's top the fingertips go."""
+
+
+@dataclass(frozen=True)
+class PickRules:
+    """Thresholds and strategy of pick selection."""
+
+    min_score: float = 0.5
+    allow_low_confidence: bool = True
+    """Publish poses whose height came from the floor plane (depth missing), flagged; False drops them."""
+    bin_polygon_mm: tuple[tuple[float, float], ...] = ()
+    """Pick points must lie inside this board-frame polygon; empty: no bin filter."""
+    order: Order = "highest"
+    nearest_to_mm: tuple[float, float] = (0.0, 0.0)
+    gripper: Gripper = field(default_factory=Gripper)
+    check_clearance: bool = True
+    avoid_radius_mm: float = 20.0
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One detected object with its pose, as pick selection sees it."""
+
+    index: int
+    score: float
+    class_id: int
+    pose: Pose
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Pickable objects in pick order, and why each of the others was left out."""
+
+    outcome: Outcome
+    order: list[int]
+    rejected: dict[int, str]
+
+
+@dataclass
+class AvoidList:
+    """Positions of failed picks, remembered for a number of cycles so the robot does not retry at once."""
+
+    cycles: int = 5
+    entries: list[tuple[np.ndarray, int]] = field(default_factory=list)
+
+    def add(self, position_mm: Sequence[float]) -> None:
+        self.entries.append((np.asarray(position_mm[:2], float), self.cycles))
+
+    def tick(self) -> None:
+        """One cycle passed: forget entries that expired."""
+        self.entries = [(p, n - 1) for p, n in self.entries if n > 1]
+
+    def blocks(self, position_mm: Sequence[float], radius_mm: float) -> bool:
+        p = np.asarray(position_mm[:2], float)
+        return any(np.linalg.norm(p - q) <= radius_mm for q, _ in self.entries)
+
+
+def _inside(point: np.ndarray, polygon: np.ndarray) -> bool:
+    return cv2.pointPolygonTest(polygon.astype(np.float32), (float(point[0]), float(point[1])), False) >= 0
+
+
+def finger_footprints_mm(pose: Pose, gripper: Gripper) -> np.ndarray:
+    """The two fingers' footprints (2, 4, 2) in the board plane, beside the part across its long axis."""
+    yaw = np.deg2rad(pose.yaw_deg)
+    u = np.array([np.cos(yaw), np.sin(yaw)])
+    v = np.array([-u[1], u[0]])
+    c = np.asarray(pose.position_mm[:2], float)
+    half_l = gripper.finger_length_mm / 2
+    out = []
+    for side in (-1.0, 1.0):
+        inner = c + side * v * gripper.opening_mm / 2
+        outer = inner + side * v * gripper.finger_width_mm
+        out.append(np.array([inner - u * half_l, inner + u * half_l, outer + u * half_l, outer - u * half_l]))
+    return np.stack(out)
+
+
+def heights_in_footprint(depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, quad_mm: np.ndarray,
+                         at_height_mm: float) -> np.ndarray:
+    """Heights above the table (mm) of the valid depth pixels seen inside a board-plane quad at a height."""
+    pts = np.c_[quad_mm, np.full(4, -at_height_mm)]  # board frame, z into the table
+    cam = pts @ board_pose.R.T + board_pose.t
+    px = (cam @ K.T)[:, :2] / cam[:, 2:3]
+    h, w = depth_mm.shape
+    x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 1, (w, h))
+    if x0 >= x1 or y0 >= y1:
+        return np.zeros(0)
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillConvexPoly(mask, np.rint((px - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
+    z = depth_mm[y0:y1, x0:x1].astype(np.float64)
+    ys, xs = np.nonzero((mask > 0) & (z > 0))
+    if not len(xs):
+        return np.zeros(0)
+    rays = np.c_[xs + x0, ys + y0, np.ones(len(xs))] @ np.linalg.inv(K).T
+    board = (rays * z[ys, xs][:, None] - board_pose.t) @ board_pose.R
+    return -board[:, 2]
+
+
+def has_clearance(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, gripper: Gripper) -> bool:
+    """Both fingers can reach ``grasp_depth_mm`` below the part's top without touching anything."""
+    h = pose.position_mm[2]
+    floor_of_fingers = h - gripper.grasp_depth_mm
+    for quad in finger_footprints_mm(pose, gripper):
+        heights = heights_in_footprint(depth_mm, K, board_pose, quad, floor_of_fingers)
+        if len(heights) and np.percentile(heights, 90) > floor_of_fingers:
+            return False
+    return True
+
+
+def select_picks(candidates: Sequence[Candidate], rules: PickRules, *, depth_mm: np.ndarray, K: np.ndarray,
+                 board_pose: BoardPose, avoid: AvoidList | None = None) -> Selection:
+    """Filter and order the candidates; see the module docstring for the rules."""
+    if not candidates:
+        return Selection(Outcome.BIN_EMPTY, [], {})
+    polygon = np.asarray(rules.bin_polygon_mm, float).reshape(-1, 2)
+    rejected: dict[int, str] = {}
+    ok: list[Candidate] = []
+    for c in candidates:
+        p = np.asarray(c.pose.position_mm, float)
+        if c.score < rules.min_score:
+            rejected[c.index] = "score"
+        elif c.pose.low_confidence and not rules.allow_low_confidence:
+            rejected[c.index] = "depth"
+        elif len(polygon) >= 3 and not _inside(p[:2], polygon):
+            rejected[c.index] = "outside_bin"
+        elif avoid is not None and avoid.blocks(p, rules.avoid_radius_mm):
+            rejected[c.index] = "avoid_list"
+        elif rules.check_clearance and not has_clearance(c.pose, depth_mm, K, board_pose, rules.gripper):
+            rejected[c.index] = "clearance"
+        else:
+            ok.append(c)
+    if rules.order == "highest":
+        ok.sort(key=lambda c: (-c.pose.position_mm[2], -c.score))
+    elif rules.order == "score":
+        ok.sort(key=lambda c: -c.score)
+    else:
+        target = np.asarray(rules.nearest_to_mm, float)
+        ok.sort(key=lambda c: float(np.linalg.norm(np.asarray(c.pose.position_mm[:2]) - target)))
+    outcome = Outcome.PICKS_AVAILABLE if ok else Outcome.NONE_PICKABLE
+    return Selection(outcome, [c.index for c in ok], rejected)
