@@ -1,0 +1,104 @@
+"""The cell's calibration file: marker baseline (drift monitor), table plane, board → robot transform.
+
+Written by ``binpick calibrate`` atomically, the previous file kept as ``<name>.bak``; read by the daemon at
+start and on SIGHUP. A missing or corrupt file is reported with its path and the key, never half-used.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from daemon import __version__
+from daemon.atomic import write_bytes_atomic, write_json_atomic
+from daemon.config import ConfigError, from_mapping
+
+CALIBRATION_FORMAT = "binpick-calibration/1"
+
+
+class CalibrationError(ValueError):
+    """The calibration file cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class MarkerBaseline:
+    """Marker centres (image px) at commissioning, averaged over frames, and the image size they belong to."""
+
+    centres_px: dict[int, tuple[float, float]]
+    image_size: tuple[int, int]
+    frames: int = 1
+    spread_px: float = 0.0
+
+
+@dataclass(frozen=True)
+class TablePlane:
+    """The table plane in the camera frame: n · X = d (mm), n pointing away from the camera."""
+
+    normal: tuple[float, float, float]
+    distance_mm: float
+    camera_height_mm: float
+    tilt_deg: float
+    rms_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class RobotTransform:
+    """Board frame (mm) → robot base frame (mm): X_base = R · X_board + t, with the fit's residuals."""
+
+    R: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+    t: tuple[float, float, float]
+    residuals_mm: tuple[float, ...] = ()
+
+    def apply(self, points_mm: np.ndarray) -> np.ndarray:
+        return np.asarray(points_mm, float) @ np.asarray(self.R).T + np.asarray(self.t)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Everything commissioning measured about a cell."""
+
+    baseline: MarkerBaseline | None = None
+    table: TablePlane | None = None
+    robot: RobotTransform | None = None
+    created: str = ""
+    tool_version: str = __version__
+    notes: dict[str, Any] = field(default_factory=dict)
+    format: str = CALIBRATION_FORMAT
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    """Read and validate a calibration file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: calibration file missing (run `binpick calibrate`)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CalibrationError(f"{path}: not a readable JSON calibration ({e})") from None
+    if not isinstance(data, dict) or data.get("format") != CALIBRATION_FORMAT:
+        raise CalibrationError(f"{path}: format: expected {CALIBRATION_FORMAT!r}")
+    try:
+        cal = from_mapping(Calibration, data, file=path)
+    except ConfigError as e:
+        raise CalibrationError(str(e)) from None
+    if cal.robot is not None:
+        R = np.asarray(cal.robot.R)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise CalibrationError(f"{path}: robot.R: not a rotation matrix")
+    return cal
+
+
+def save_calibration(cal: Calibration, path: str | Path) -> Path:
+    """Write atomically, keeping the previous file as ``.bak``; stamps the time and tool version."""
+    path = Path(path)
+    stamped = Calibration(**{**cal.__dict__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                             "tool_version": __version__})
+    if path.exists():  # the current file stays in place until the new one replaces it
+        write_bytes_atomic(path.with_name(path.name + ".bak"), path.read_bytes())
+    write_json_atomic(path, asdict(stamped))
+    return path
