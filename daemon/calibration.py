@@ -16,6 +16,7 @@ import numpy as np
 
 from daemon import __version__
 from daemon.atomic import write_bytes_atomic, write_json_atomic
+from daemon.board import ROI_MARKER_IDS
 from daemon.config import ConfigError, from_mapping
 
 CALIBRATION_FORMAT = "binpick-calibration/1"
@@ -33,6 +34,10 @@ class MarkerBaseline:
     image_size: tuple[int, int]
     frames: int = 1
     spread_px: float = 0.0
+
+    def roi_centres(self) -> np.ndarray:
+        """Centres of the ROI markers 0..3 (4, 2), in ROI-corner order."""
+        return np.array([self.centres_px[i] for i in ROI_MARKER_IDS], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,8 @@ def load_calibration(path: str | Path) -> Calibration:
         cal = from_mapping(Calibration, data, file=path)
     except ConfigError as e:
         raise CalibrationError(str(e)) from None
+    if cal.baseline is not None and not all(i in cal.baseline.centres_px for i in ROI_MARKER_IDS):
+        raise CalibrationError(f"{path}: baseline.centres_px: markers 0..3 are all needed")
     if cal.robot is not None:
         R = np.asarray(cal.robot.R)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:

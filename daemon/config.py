@@ -37,11 +37,45 @@ class ReplayCameraConfig:
 
 
 @dataclass(frozen=True)
+class StreamConfig:
+    """The colour stream a depth camera delivers; depth is aligned to it, so it has the same size."""
+
+    width: int = 640
+    """Image width in pixels."""
+    height: int = 480
+    """Image height in pixels."""
+    fps: int = 15
+    """Frames per second the device streams at."""
+
+
+@dataclass(frozen=True)
+class OakCameraConfig(StreamConfig):
+    """A Luxonis OAK-D (depthai 3.x): colour from CAM_A, stereo depth from CAM_B/CAM_C aligned to colour."""
+
+    device_id: str = ""
+    """Device ID (MX ID), name or IP address of the camera to open; empty opens the first one found."""
+    stereo_preset: Literal["DEFAULT", "FACE", "HIGH_DETAIL", "ROBOTICS"] = "DEFAULT"
+    """StereoDepth profile preset (``dai.node.StereoDepth.PresetMode``)."""
+    confidence_threshold: int = -1
+    """Stereo confidence threshold 0..255 (``StereoDepthConfig.setConfidenceThreshold``); -1 keeps the preset's."""
+
+
+@dataclass(frozen=True)
+class RealSenseCameraConfig(StreamConfig):
+    """An Intel RealSense D455 (pyrealsense2): colour bgr8 and depth z16, depth aligned to colour."""
+
+    serial: str = ""
+    """Serial number of the camera to open; empty opens the first one found."""
+
+
+@dataclass(frozen=True)
 class CameraConfig:
     """Which camera backend to use and its settings."""
 
     backend: Literal["replay", "oak", "realsense"] = "replay"
     replay: ReplayCameraConfig = field(default_factory=ReplayCameraConfig)
+    oak: OakCameraConfig = field(default_factory=OakCameraConfig)
+    realsense: RealSenseCameraConfig = field(default_factory=RealSenseCameraConfig)
 
 
 @dataclass(frozen=True)
@@ -74,10 +108,23 @@ def load_config(path: str | Path) -> Config:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "", f"not valid TOML: {e}") from e
     config = from_mapping(Config, data, file=path, base_dir=path.parent)
+    _check_camera(config.camera, path)
     _check_board(config.board, path)
     if config.roi.size_px < 32:
         raise ConfigError(path, "roi.size_px", f"expected an integer >= 32, got {config.roi.size_px}")
     return config
+
+
+def _check_camera(camera: CameraConfig, file: Path) -> None:
+    """Range checks of the device settings that types alone cannot express."""
+    for name in ("oak", "realsense"):
+        stream: StreamConfig = getattr(camera, name)
+        for key in ("width", "height", "fps"):
+            if (value := getattr(stream, key)) < 1:
+                raise ConfigError(file, f"camera.{name}.{key}", f"expected an integer >= 1, got {value}")
+    if not -1 <= camera.oak.confidence_threshold <= 255:
+        raise ConfigError(file, "camera.oak.confidence_threshold",
+                          f"expected -1 (the preset's) or 0..255, got {camera.oak.confidence_threshold}")
 
 
 def _check_board(board: Board, file: Path) -> None:

@@ -1,22 +1,26 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
 markers → ROI (homography, board pose) → warp → network → decode + NMS → back to the image (paper Eq. 8) →
-pose of every detection; each stage timed.
+pose of every detection; each stage timed. With a commissioning baseline the markers are also checked for
+drift: moved markers, or fewer than two agreeing, stop the cycle before detection; hidden markers with the
+visible ones agreeing use the baseline's homography.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 
 from daemon.board import Board
+from daemon.calibration import MarkerBaseline
 from daemon.detect.detector import Detector
 from daemon.detect.postprocess import Detections
+from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.geometry.rbox import rbox_to_corners
-from daemon.markers import MarkerDetector, RoiView, locate_roi, warp_roi
+from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
 from daemon.pose import Pose, camera_height_mm, metric_pose, paper_pose, roi_to_image
 
 PoseMethod = Literal["metric", "paper"]
@@ -32,6 +36,8 @@ class PerceptionResult:
     detections: Detections
     poses: list[Pose]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    markers: MarkerCheck | None = None
+    """The drift check against the baseline (None without a baseline)."""
 
     def outlines_px(self) -> np.ndarray:
         """Each detection's corners in camera pixels (N, 4, 2), through the inverse homography."""
@@ -45,7 +51,8 @@ class Perception:
     """Turns an RGB-D frame into detections with poses."""
 
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
-                 fallback_height_mm: float = 20.0, dist: np.ndarray | None = None) -> None:
+                 fallback_height_mm: float = 20.0, dist: np.ndarray | None = None,
+                 baseline: MarkerBaseline | None = None, drift_px: float = 3.0) -> None:
         self.board = board
         self.detector = detector
         self.size = detector.size
@@ -53,6 +60,8 @@ class Perception:
         self.pose_method = pose_method
         self.fallback_height_mm = fallback_height_mm
         self.dist = dist
+        self.baseline = baseline
+        self.drift_px = drift_px
         c = board.roi_centres_mm()
         self.mm_per_px = float(np.linalg.norm(c[1] - c[0])) / self.size
 
@@ -60,11 +69,16 @@ class Perception:
         """Run the whole pipeline on one frame; an unresolved ROI gives no detections."""
         t0 = time.perf_counter()
         view = locate_roi(self.markers, color, K, self.dist, self.size)
+        check = None
+        if self.baseline is not None and view is not None:
+            check = check_markers(marker_centres(view.corners), self.baseline, self.drift_px)
+            if check.state is MarkerState.OK and view.predicted:
+                view = replace(view, H=roi_homography(self.baseline.roi_centres(), self.size))
         t1 = time.perf_counter()
         timings = {"markers": (t1 - t0) * 1e3}
-        if view is None or view.pose is None:
+        if view is None or view.pose is None or (check is not None and check.state is not MarkerState.OK):
             timings.update(warp=0.0, infer=0.0, decode_nms=0.0, pose=0.0, total=timings["markers"])
-            return PerceptionResult(view, None, Detections.empty(), [], timings)
+            return PerceptionResult(view, None, Detections.empty(), [], timings, check)
         roi = warp_roi(color, view.H, self.size)
         t2 = time.perf_counter()
         loc, conf = self.detector.infer(roi)
@@ -75,7 +89,7 @@ class Perception:
         t5 = time.perf_counter()
         timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2) * 1e3, decode_nms=(t4 - t3) * 1e3,
                        pose=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3)
-        return PerceptionResult(view, roi, det, poses, timings)
+        return PerceptionResult(view, roi, det, poses, timings, check)
 
     def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:
         H_inv = np.linalg.inv(view.H)

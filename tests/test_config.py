@@ -173,7 +173,7 @@ def test_wrong_type(tmp_path: Path, text: str, key: str, expected: str) -> None:
 
 @pytest.mark.parametrize(("text", "key", "listing"), [
     ("colour = 1\n", "colour", "board, camera, roi"),
-    ("[camera]\nbackends = 'oak'\n", "camera.backends", "backend, replay"),
+    ("[camera]\nbackends = 'oak'\n", "camera.backends", "backend, oak, realsense, replay"),
     ("[camera.replay]\nspeed = 2\n", "camera.replay.speed", "fps, loop, path"),
     ("[roi]\nsize = 300\n", "roi.size", "size_px"),
 ])

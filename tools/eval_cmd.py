@@ -33,7 +33,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-method", choices=("metric", "paper"), default="metric")
     parser.add_argument("--plots", help="folder for the PR curves and annotated detections")
     parser.add_argument("--annotate", type=int, default=6, help="annotated frames written with --plots")
-    parser.add_argument("--score-threshold", type=float, help="override the card's operating threshold")
+    parser.add_argument("--score-threshold", type=float, default=0.05,
+                        help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
+                             "daemon uses the card's operating threshold)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
 
