@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 from daemon.board import Board
+from daemon.picking import PickRules
 
 T = TypeVar("T")
 
@@ -73,6 +74,8 @@ class CameraConfig:
     """Which camera backend to use and its settings."""
 
     backend: Literal["replay", "oak", "realsense"] = "replay"
+    reconnect_s: tuple[float, float] = (0.5, 10.0)
+    """Wait before reconnecting a lost camera: first, then doubling up to the second value."""
     replay: ReplayCameraConfig = field(default_factory=ReplayCameraConfig)
     oak: OakCameraConfig = field(default_factory=OakCameraConfig)
     realsense: RealSenseCameraConfig = field(default_factory=RealSenseCameraConfig)
@@ -86,12 +89,67 @@ class RoiConfig:
 
 
 @dataclass(frozen=True)
+class DetectorConfig:
+    """The rotated-box detector: an ONNX model with its card beside it."""
+
+    model: Path = Path("../models/binpick-pens.int8.onnx")
+    threads: int = 2
+    """Intra-op threads of ONNX Runtime."""
+    score_threshold: float = 0.0
+    """Operating confidence threshold; 0 uses the model card's."""
+    nms_iou: float = 0.0
+    """Rotated-NMS IoU threshold; 0 uses the model card's."""
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """How detections become 3D pick poses."""
+
+    method: Literal["metric", "paper"] = "metric"
+    part_top_height_mm: float = 20.0
+    """Height of a part's top above the table when it lies on the bin floor: used, flagged low-confidence,
+    where the depth over a part is missing."""
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    """When the pipeline runs."""
+
+    mode: Literal["continuous", "on_demand"] = "continuous"
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """The read-only status page and metrics endpoint."""
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = 8080
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The commissioning file (``binpick calibrate``) and the drift threshold checked every frame."""
+
+    path: Path | None = None
+    """The calibration JSON; "" (default) runs uncommissioned: no drift check, no robot frame."""
+    drift_px: float = 3.0
+    """A marker farther than this from its baseline position means the camera or board moved: DRIFT."""
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole binpick configuration file."""
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     board: Board = field(default_factory=Board)
     roi: RoiConfig = field(default_factory=RoiConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    picking: PickRules = field(default_factory=PickRules)
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    status: StatusConfig = field(default_factory=StatusConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
 
 def load_config(path: str | Path) -> Config:
@@ -171,7 +229,7 @@ def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path 
     if dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, file=file, key=key, base_dir=base_dir)
     if origin in (Union, types.UnionType):
-        if value is None and type(None) in args:
+        if (value is None or value == "") and type(None) in args:  # TOML has no null: "" means none
             return None
         inner = [a for a in args if a is not type(None)]
         return _convert(inner[0], value, file=file, key=key, base_dir=base_dir)

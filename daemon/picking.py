@@ -59,6 +59,8 @@ class PickRules:
     gripper: Gripper = field(default_factory=Gripper)
     check_clearance: bool = True
     avoid_radius_mm: float = 20.0
+    avoid_cycles: int = 5
+    """How many cycles a failed pick's position stays on the avoid list."""
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,15 @@ from typing import get_type_hints
 import pytest
 
 from daemon.board import Board
-from daemon.config import CameraConfig, Config, ConfigError, ReplayCameraConfig, RoiConfig, load_config
+from daemon.config import (
+    CameraConfig,
+    Config,
+    ConfigError,
+    DetectorConfig,
+    ReplayCameraConfig,
+    RoiConfig,
+    load_config,
+)
 from tools.cli import main as cli_main
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "config" / "example.toml"
@@ -60,6 +68,7 @@ def test_valid_file_loads_into_typed_objects(tmp_path: Path) -> None:
         board=Board(dictionary="DICT_4X4_50", marker_size_mm=40.0,
                     markers={0: (0.0, 0.0), 1: (600.5, 0.0), 2: (0.0, 590.0), 3: (600.5, 590.0), 7: (300.0, -20.0)}),
         roi=RoiConfig(size_px=256),
+        detector=DetectorConfig(model=tmp_path / DetectorConfig().model),
     )
     assert isinstance(config.camera.replay.fps, float)  # an integer in TOML becomes the declared float
     assert isinstance(config.board.marker_size_mm, float)
@@ -136,9 +145,11 @@ def test_example_loads_and_equals_defaults(tmp_path: Path) -> None:
     # Defaults are what an empty file in the same folder gives (paths relative to that folder).
     shutil.copy(EXAMPLE, tmp_path / "example.toml")
     assert load_config(tmp_path / "example.toml") == load_config(write(tmp_path, "", "empty.toml"))
-    # And, path aside, the dataclass defaults themselves.
-    assert dataclasses.replace(config, camera=dataclasses.replace(
-        config.camera, replay=dataclasses.replace(config.camera.replay, path=Path("recording")))) == Config()
+    # And, paths aside, the dataclass defaults themselves.
+    assert dataclasses.replace(
+        config, camera=dataclasses.replace(config.camera, replay=dataclasses.replace(config.camera.replay,
+                                                                                    path=Path("recording"))),
+        detector=dataclasses.replace(config.detector, model=DetectorConfig().model)) == Config()
 
 
 def test_example_every_key_is_commented() -> None:
@@ -172,8 +183,8 @@ def test_wrong_type(tmp_path: Path, text: str, key: str, expected: str) -> None:
 
 
 @pytest.mark.parametrize(("text", "key", "listing"), [
-    ("colour = 1\n", "colour", "board, camera, roi"),
-    ("[camera]\nbackends = 'oak'\n", "camera.backends", "backend, oak, realsense, replay"),
+    ("colour = 1\n", "colour", "board, calibration, camera, detector, picking, pose, roi, status, trigger"),
+    ("[camera]\nbackends = 'oak'\n", "camera.backends", "backend, oak, realsense, reconnect_s, replay"),
     ("[camera.replay]\nspeed = 2\n", "camera.replay.speed", "fps, loop, path"),
     ("[roi]\nsize = 300\n", "roi.size", "size_px"),
 ])
