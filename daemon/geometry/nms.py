@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from daemon.geometry.iou import may_overlap, rbox_iou
+from daemon.geometry.iou import rbox_iou
 from daemon.geometry.rbox import _as_boxes
 
 
@@ -15,8 +15,8 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
 
     Boxes are visited in descending score (equal scores: lower index first); each kept box suppresses the
     remaining ones of its class (all boxes are one class when ``class_ids`` is None) whose polygon IoU with it
-    exceeds ``iou_threshold``. The IoUs of all same-class pairs whose circumscribed circles meet are computed in
-    one vectorised call (each pair once), then the greedy pass walks that sparse result.
+    exceeds ``iou_threshold``: one vectorised IoU call per kept box, against only the surviving candidates whose
+    circumscribed circles meet its own, so clusters of duplicates vanish after a single call.
     ``max_output`` caps the number kept over all classes (the highest scores win).
     """
     b = _as_boxes(boxes)
@@ -31,19 +31,18 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
     limit = len(b) if max_output is None else max_output
     order = np.argsort(-s, kind="stable")
     b, cls = b[order], cls[order]
-    i, j = np.triu_indices(len(b), k=1)  # rank i above rank j
-    near = (cls[i] == cls[j]) & may_overlap(b[i], b[j])
-    i, j = i[near], j[near]
-    clash = rbox_iou(b[i], b[j]) > iou_threshold
-    rivals: list[list[int]] = [[] for _ in range(len(b))]
-    for a, c in zip(i[clash].tolist(), j[clash].tolist(), strict=True):
-        rivals[a].append(c)
-    suppressed = np.zeros(len(b), dtype=bool)
+    reach = 0.5 * np.hypot(b[:, 2], b[:, 3])
+    alive = np.ones(len(b), dtype=bool)
     kept: list[int] = []
-    for k in range(len(b)):
+    for i in range(len(b)):
         if len(kept) >= limit:
             break
-        if not suppressed[k]:
-            kept.append(k)
-            suppressed[rivals[k]] = True
+        if not alive[i]:
+            continue
+        kept.append(i)
+        rest = np.flatnonzero(alive[i + 1:]) + i + 1
+        near = rest[(cls[rest] == cls[i])
+                    & (np.hypot(b[rest, 0] - b[i, 0], b[rest, 1] - b[i, 1]) < reach[rest] + reach[i])]
+        if len(near):
+            alive[near[rbox_iou(b[i], b[near]) > iou_threshold]] = False
     return order[np.asarray(kept, dtype=np.int64)].astype(np.int64)
