@@ -20,6 +20,8 @@ INNER_WIDTH = 0.5
 INNER_LENGTH = 0.8
 """Share of the box's width and length whose depth is used (the rim of a box sees the floor behind it)."""
 MIN_DEPTH_PIXELS = 12
+EXCLUSIVE_SHARE = 0.3
+"""Pixels shared with other detections are left out only if this share of the object's valid depth remains."""
 
 
 @dataclass(frozen=True)
@@ -61,14 +63,17 @@ def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: l
     if x0 >= x1 or y0 >= y1:
         return np.zeros((0, 2)), np.zeros(0), 0.0
     box = (int(x0), int(y0), int(x1), int(y1))
+    values = depth_mm[y0:y1, x0:x1]
     own = _quad_mask(depth_mm.shape, [quad_px], box)
+    region = own
     if exclude_px:
         exclusive = own & ~_quad_mask(depth_mm.shape, exclude_px, box)
-        if np.count_nonzero(exclusive) >= MIN_DEPTH_PIXELS:
-            own = exclusive
-    values = depth_mm[y0:y1, x0:x1]
-    valid = own & (values > 0)
-    share = float(np.count_nonzero(valid)) / max(1, int(np.count_nonzero(own)))
+        # only when enough of the object's own depth is left: a pen buried in a pile keeps its whole box
+        enough = max(MIN_DEPTH_PIXELS, EXCLUSIVE_SHARE * np.count_nonzero(own & (values > 0)))
+        if np.count_nonzero(exclusive & (values > 0)) >= enough:
+            region = exclusive
+    valid = region & (values > 0)
+    share = float(np.count_nonzero(valid)) / max(1, int(np.count_nonzero(region)))
     ys, xs = np.nonzero(valid)
     return np.c_[xs + x0, ys + y0].astype(np.float64), values[valid].astype(np.float64), share
 
