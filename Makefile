@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint clean
+.PHONY: demo test lint model clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (binpick needs Python >= 3.11)"; exit 1; }
@@ -14,14 +14,28 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/binpick demo
+	$(BIN)/binpick run --config config/demo.toml --print-targets
 
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# Reproduce the shipped model from scratch: generate the data, train (about 55 min on 2 cores), export, evaluate.
+DATA ?= data
+model: $(STAMP)
+	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 2500 --seed 1000 --preset paper --workers 2
+	$(BIN)/binpick synth --out $(DATA)/train_random --frames 1500 --seed 2000 --preset random --workers 2
+	$(BIN)/binpick synth --out $(DATA)/val_paper --frames 100 --seed 3000 --preset paper --workers 2
+	$(BIN)/binpick synth --out $(DATA)/test_paper --frames 200 --seed 7777 --preset paper --workers 2
+	$(BIN)/binpick train --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
+	    --out runs/shipped --epochs 14 --batch-size 16 --seed 1 --max-minutes 55
+	$(BIN)/binpick export --checkpoint runs/shipped/last.pt --out models/binpick-pens \
+	    --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
+	$(BIN)/binpick eval --dataset $(DATA)/test_paper --model models/binpick-pens.int8.onnx \
+	    --json runs/shipped/eval_test.json --plots runs/shipped/plots --update-card
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info out

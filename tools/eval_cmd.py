@@ -98,6 +98,9 @@ def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | Non
 
 
 def main(args: argparse.Namespace) -> int:
+    if Path(args.json).resolve() == card_path(args.model).resolve():
+        print(f"error: --json {args.json} would overwrite the model's card; choose another file", file=sys.stderr)
+        return 2
     plots = Path(args.plots) if args.plots else None
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,75 @@
+"""The shipped model: loads with its card, finds the real pens of the paper's cell, works on fresh scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import PROJECT_ROOT
+
+from daemon.annotate import GREEN, YELLOW, draw_rboxes, scale_rboxes
+from daemon.detect.detector import Detector
+from daemon.geometry.iou import ariou180_matrix
+from daemon.perception import Perception
+from daemon.recording import Recording
+from tools.synth.generate import generate
+
+SHIPPED = PROJECT_ROOT / "models" / "binpick-pens.int8.onnx"
+
+
+@pytest.fixture(scope="module")
+def detector() -> Detector:
+    return Detector(SHIPPED)
+
+
+def test_shipped_model_card(detector: Detector) -> None:
+    card = detector.card
+    assert card.precision == "int8" and card.classes == ["pen"] and card.backbone == "compact"
+    assert card.training["command"].startswith("binpick train") and card.gflops < 1.0
+    assert SHIPPED.stat().st_size < 5e6
+
+
+def _found(det_boxes: np.ndarray, gt: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """Per ground-truth box: is some detection at ArIoU180 >= threshold (detection turned to the GT)?"""
+    if not len(det_boxes):
+        return np.zeros(len(gt), bool)
+    return (ariou180_matrix(det_boxes, gt) >= threshold).any(axis=0)
+
+
+def test_real_frame_every_pen_found_and_no_false_positive(detector: Detector, real_scene: Path,
+                                                          tmp_path: Path) -> None:
+    """Acceptance on the real D455 frame: marker ID1 is hidden there, so the ROI comes from the board pose."""
+    rec = Recording(real_scene)
+    frame = rec.read(0)
+    result = Perception(rec.info.board, detector).process(frame.color, frame.depth, frame.K)
+    assert result.view is not None and result.view.predicted == (1,)
+    gt = np.array([o.rbox for o in frame.objects])
+    det = result.detections
+    assert _found(det.boxes, gt).all(), f"missed pens: {det.boxes.round(1)} vs {gt}"
+    matched = (ariou180_matrix(det.boxes, gt) >= 0.5).any(axis=1)
+    assert matched.all(), f"false positives above {detector.score_threshold}: {det.boxes[~matched].round(1)}"
+    picture = draw_rboxes(result.roi, gt, color=YELLOW, scale=2.0)
+    picture = draw_rboxes(picture, scale_rboxes(det.boxes, 2.0), color=GREEN, thickness=2,
+                          labels=[f"{s:.2f}" for s in det.scores])
+    assert cv2.imwrite(str(tmp_path / "real_frame_detections.png"), picture)
+
+
+def test_fresh_generated_scenes(detector: Detector, tmp_path: Path) -> None:
+    """A regression guard on 8 fresh paper-like frames (the full figures come from `binpick eval`)."""
+    generate(tmp_path / "fresh", 8, seed=424242, preset="paper", progress=False)
+    rec = Recording(tmp_path / "fresh")
+    perception = Perception(rec.info.board, detector)
+    found = total = false = 0
+    for f in rec:
+        result = perception.process(f.color, f.depth, f.K)
+        gt = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
+        easy = np.array([not o.difficult for o in f.objects], bool)
+        found += int(_found(result.detections.boxes, gt[easy]).sum())
+        total += int(easy.sum())
+        if len(result.detections):
+            false += int((~(ariou180_matrix(result.detections.boxes, gt) >= 0.5).any(axis=1)).sum()) if len(gt) \
+                else len(result.detections)
+    assert total > 15
+    assert found / total >= 0.9 and false <= 0.1 * total
