@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Collection
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("tools.run_cmd", "run the daemon: camera → detector → pose → picks → publishers"),
     "config": ("tools.config_cmd", "check a configuration file"),
     "dataset": ("tools.dataset_cmd", "validate and summarise a recording, or warp it into a .rbox ROI set"),
     "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),

@@ -1,0 +1,306 @@
+"""The daemon: one long-running process per cell (``binpick run --config FILE``, ``python -m daemon``).
+
+A capture thread keeps the freshest frame; the pipeline thread runs perception → drift check → pick
+selection → publishers, in ``continuous`` mode on every new frame, in ``on_demand`` mode on a trigger with a
+frame taken after it. Everything that can be checked before serving — configuration, model, calibration — is
+checked at start-up, so a bad install fails before READY with a clear message and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from daemon import __version__
+from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rboxes
+from daemon.calibration import Calibration, load_calibration
+from daemon.camera import make_camera
+from daemon.config import Config
+from daemon.detect.detector import Detector
+from daemon.drift import MarkerCheck, MarkerState
+from daemon.grabber import FrameGrabber
+from daemon.perception import STAGES, Perception, PerceptionResult
+from daemon.picking import AvoidList, Candidate, Outcome, select_picks
+from daemon.sdnotify import Notifier
+from daemon.states import State
+from daemon.status_http import Metric, StatusServer
+
+log = logging.getLogger("binpick")
+
+
+@dataclass(frozen=True)
+class Target:
+    """One pick target in pick order: the board-frame pose and what the PLC / robot need with it."""
+
+    rank: int
+    class_id: int
+    class_name: str
+    position_mm: tuple[float, float, float]
+    yaw_deg: float
+    score: float
+    low_confidence: bool
+    rbox_roi: tuple[float, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"rank": self.rank, "class_id": self.class_id, "class": self.class_name,
+                "position_mm": [round(v, 2) for v in self.position_mm], "yaw_deg": round(self.yaw_deg, 2),
+                "score": round(self.score, 4), "low_confidence": self.low_confidence,
+                "rbox_roi": [round(v, 2) for v in self.rbox_roi]}
+
+
+@dataclass
+class Cycle:
+    """The result of one pipeline cycle."""
+
+    number: int
+    frame_time: float
+    state: State
+    message: str
+    targets: list[Target]
+    rejected: dict[int, str]
+    timings_ms: dict[str, float]
+    markers: MarkerCheck | None
+    annotated: np.ndarray | None = None
+
+
+@dataclass
+class _Counters:
+    cycles: int = 0
+    detections: int = 0
+    faults: dict[str, int] = field(default_factory=lambda: {"drift": 0, "no_markers": 0})
+
+
+class Service:
+    """Wires camera, perception, picking and publishers; ``run()`` blocks until ``stop()``."""
+
+    def __init__(self, config: Config, *, camera_factory: Callable[[], Any] | None = None) -> None:
+        self.config = config
+        d = config.detector
+        self.detector = Detector(d.model, threads=d.threads, score_threshold=d.score_threshold or None,
+                                 nms_iou=d.nms_iou or None)
+        self.calibration: Calibration | None = self._load_calibration()
+        self.perception = self._perception()
+        self.grabber = FrameGrabber(camera_factory or (lambda: make_camera(config.camera)),
+                                    backoff_s=config.camera.reconnect_s)
+        self.avoid = AvoidList(cycles=config.picking.avoid_cycles)
+        self.notifier = Notifier()
+        self.status_server = (StatusServer(_StatusView(self), config.status.bind, config.status.port)
+                              if config.status.enabled else None)
+        self._stop = threading.Event()
+        self._trigger_time: float | None = None
+        self._lock = threading.Lock()
+        self.latest: Cycle | None = None
+        self.state, self.message = State.STARTING, "starting"
+        self.counters = _Counters()
+        self.started = time.monotonic()
+        self.listeners: list[Callable[[Cycle], None]] = []
+        """Publishers called after every cycle (Modbus, RTDE, the console printer)."""
+
+    def _perception(self) -> Perception:
+        baseline = self.calibration.baseline if self.calibration else None
+        return Perception(self.config.board, self.detector, pose_method=self.config.pose.method,
+                          fallback_height_mm=self.config.pose.part_top_height_mm, baseline=baseline,
+                          drift_px=self.config.calibration.drift_px)
+
+    def _load_calibration(self) -> Calibration | None:
+        path = self.config.calibration.path
+        return load_calibration(path) if path is not None else None
+
+    def reload_calibration(self) -> None:
+        """SIGHUP: read the calibration again; a bad file keeps the previous one and says so."""
+        self.notifier.reloading()
+        try:
+            self.calibration = self._load_calibration()
+            self.perception = self._perception()
+            log.info("calibration reloaded from %s", self.config.calibration.path)
+        except ValueError as e:
+            log.error("calibration reload failed, keeping the previous one: %s", e)
+        self.notifier.ready()
+
+    def trigger(self) -> None:
+        """On-demand mode: the next cycle uses a frame taken after now."""
+        self._trigger_time = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> None:
+        """Serve until stopped (SIGTERM / SIGINT), then shut down cleanly."""
+        self.grabber.start()
+        if self.status_server is not None:
+            self.status_server.start()
+        self.notifier.ready()
+        log.info("binpick %s ready: camera %s, model %s, trigger %s", __version__, self.config.camera.backend,
+                 self.detector.model_path.name, self.config.trigger.mode)
+        count = 0
+        try:
+            while not self._stop.is_set():
+                count = self._step(count)
+        finally:
+            self.notifier.stopping()
+            self._set_state(State.STOPPING, "stopping")
+            self.grabber.stop()
+            if self.status_server is not None:
+                self.status_server.stop()
+            log.info("stopped")
+
+    def _step(self, count: int) -> int:
+        on_demand = self.config.trigger.mode == "on_demand"
+        if on_demand and self._trigger_time is None:
+            self._stop.wait(0.05)
+            self._heartbeat()
+            return count
+        got = self.grabber.latest(newer_than=count, after_time=self._trigger_time or 0.0, timeout_s=0.25)
+        if got is None:
+            if not self.grabber.connected:
+                self._set_state(State.CAMERA_FAULT, self.grabber.last_error or "waiting for the camera")
+            if self.grabber.finished:
+                log.info("end of the recording: stopping")
+                self._stop.set()
+            self._heartbeat()
+            return count
+        count, frame = got
+        self._trigger_time = None
+        cycle = self.process(frame.color, frame.depth, frame.K, frame.timestamp_s)
+        for listener in self.listeners:
+            listener(cycle)
+        self._heartbeat()
+        return count
+
+    def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray, frame_time: float) -> Cycle:
+        """One cycle on one frame: perception, drift check, pick selection; updates state and status."""
+        result = self.perception.process(color, depth, K)
+        check = result.markers
+        state, message, targets, rejected = self._decide(result, check, depth, K)
+        self.avoid.tick()
+        with self._lock:
+            self.counters.cycles += 1
+            self.counters.detections += len(result.detections)
+            cycle = Cycle(self.counters.cycles, frame_time, state, message, targets, rejected, result.timings_ms,
+                          check, _annotate(result, targets, state))
+            self.latest = cycle
+        self._set_state(state, message)
+        return cycle
+
+    def _decide(self, result: PerceptionResult, check: MarkerCheck | None, depth: np.ndarray, K: np.ndarray
+                ) -> tuple[State, str, list[Target], dict[int, str]]:
+        if result.view is None or result.view.pose is None:
+            self.counters.faults["no_markers"] += 1
+            return State.NO_MARKERS, "markers not found", [], {}
+        if check is not None and check.state is MarkerState.DRIFT:
+            self.counters.faults["drift"] += 1
+            return (State.DRIFT, f"markers {list(check.moved)} moved {check.max_shift_px:.1f} px from the "
+                    "baseline: recommission", [], {})
+        if check is not None and check.state is MarkerState.NO_MARKERS:
+            self.counters.faults["no_markers"] += 1
+            return State.NO_MARKERS, f"only markers {list(check.agreeing)} agree with the baseline", [], {}
+        det = result.detections
+        cands = [Candidate(k, float(det.scores[k]), int(det.class_ids[k]), result.poses[k]) for k in range(len(det))]
+        sel = select_picks(cands, self.config.picking, depth_mm=depth, K=K, board_pose=result.view.pose,
+                           avoid=self.avoid)
+        names = self.detector.card.classes
+        targets = [Target(rank, int(det.class_ids[k]), names[int(det.class_ids[k]) - 1],
+                          result.poses[k].position_mm, result.poses[k].yaw_deg, float(det.scores[k]),
+                          result.poses[k].low_confidence, tuple(float(v) for v in det.boxes[k]))
+                   for rank, k in enumerate(sel.order)]
+        state = {Outcome.PICKS_AVAILABLE: State.READY, Outcome.NONE_PICKABLE: State.NONE_PICKABLE,
+                 Outcome.BIN_EMPTY: State.BIN_EMPTY}[sel.outcome]
+        message = f"{len(targets)} of {len(det)} objects pickable"
+        if result.view.predicted:
+            message += f"; markers {list(result.view.predicted)} hidden, taken from the board pose"
+        return state, message, targets, sel.rejected
+
+    def faults(self) -> dict[str, int]:
+        """Fault counts by kind since start."""
+        return {"camera": self.grabber.faults, **self.counters.faults}
+
+    def report_failed_pick(self, position_mm: tuple[float, float, float]) -> None:
+        """The robot could not pick here: avoid this spot for a few cycles."""
+        self.avoid.add(position_mm)
+
+    def _set_state(self, state: State, message: str) -> None:
+        if state is not self.state:
+            log.info("state %s -> %s: %s", self.state.name, state.name, message)
+            self.notifier.status(f"{state.name}: {message}")
+        self.state, self.message = state, message
+
+    def _heartbeat(self) -> None:
+        if self.state.healthy:
+            self.notifier.watchdog()
+
+
+def _annotate(result: PerceptionResult, targets: list[Target], state: State) -> np.ndarray | None:
+    """The ROI ×2 with detections (green: pick order number; red: not pickable) and the state."""
+    if result.roi is None:
+        return None
+    picked = {t.rbox_roi for t in targets}
+    boxes = result.detections.boxes
+    ok = np.array([tuple(float(v) for v in b) in picked for b in boxes], bool)
+    img = draw_rboxes(result.roi, boxes[~ok], color=RED, scale=2.0)
+    order = np.array([t.rbox_roi for t in targets]).reshape(-1, 5)
+    img = draw_rboxes(img, scale_rboxes(order, 2.0), color=GREEN, thickness=2,
+                      labels=[str(t.rank + 1) for t in targets])
+    put_label(img, f"{state.name}  {result.timings_ms.get('total', 0):.1f} ms", (8, 22),
+              YELLOW if state is not State.READY else GREEN, size=0.6)
+    return img
+
+
+class _StatusView:
+    """The service as the status page sees it (read-only)."""
+
+    def __init__(self, service: Service) -> None:
+        self.s = service
+
+    def status(self) -> dict[str, Any]:
+        s, c = self.s, self.s.latest
+        markers: dict[str, Any] = {"baseline": s.calibration is not None and s.calibration.baseline is not None}
+        if c is not None and c.markers is not None:
+            markers.update(state=c.markers.state.value, moved=list(c.markers.moved),
+                           max_shift_px=round(c.markers.max_shift_px, 2))
+        return {"state": s.state.name.lower(), "state_code": int(s.state), "message": s.message,
+                "cycle": c.number if c else 0,
+                "timings_ms": {k: round(v, 2) for k, v in (c.timings_ms if c else {}).items()},
+                "faults": s.faults(),
+                "camera": {"backend": s.config.camera.backend, "connected": s.grabber.connected,
+                           "last_error": s.grabber.last_error},
+                "markers": markers, "model": s.detector.model_path.name,
+                "uptime_s": round(time.monotonic() - s.started, 1), "version": __version__}
+
+    def targets(self) -> list[dict[str, Any]]:
+        c = self.s.latest
+        return [t.to_json() for t in c.targets] if c else []
+
+    def annotated_jpeg(self) -> bytes | None:
+        c = self.s.latest
+        if c is None or c.annotated is None:
+            return None
+        ok, buf = cv2.imencode(".jpg", c.annotated, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        return buf.tobytes() if ok else None
+
+    def metrics(self) -> list[Metric]:
+        s, c = self.s, self.s.latest
+        out = [Metric("binpick_state", "Daemon state code (see docs)", "gauge", int(s.state)),
+               Metric("binpick_cycles_total", "Pipeline cycles run", "counter", s.counters.cycles),
+               Metric("binpick_detections_total", "Objects detected", "counter", s.counters.detections)]
+        out += [Metric("binpick_faults_total", "Faults by kind", "counter", n, {"kind": k})
+                for k, n in s.faults().items()]
+        if c is not None:
+            out += [Metric("binpick_stage_ms", "Last cycle's time per stage", "gauge", c.timings_ms.get(k, 0.0),
+                           {"stage": k}) for k in STAGES]
+            out.append(Metric("binpick_targets", "Pickable targets in the last cycle", "gauge", len(c.targets)))
+        return out
+
+
+def install_signal_handlers(service: Service) -> None:
+    """SIGTERM / SIGINT stop the service; SIGHUP reloads the calibration."""
+    signal.signal(signal.SIGTERM, lambda *_: service.stop())
+    signal.signal(signal.SIGINT, lambda *_: service.stop())
+    signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=service.reload_calibration, daemon=True).start())

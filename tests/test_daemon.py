@@ -1,0 +1,198 @@
+"""The daemon end to end: as a subprocess on a generated recording (targets vs ground truth, SIGTERM), start-up
+failures, and its fault handling in-process (camera lost, marker hidden, markers moved, depth missing)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import PROJECT_ROOT
+
+from daemon.calibration import Calibration, MarkerBaseline, save_calibration
+from daemon.camera.replay import ReplayCamera, ReplayFaults
+from daemon.config import load_config
+from daemon.geometry.rbox import rbox_to_corners
+from daemon.markers import MarkerDetector, marker_centres
+from daemon.pose import roi_to_image
+from daemon.recording import Recording
+from daemon.service import Service
+from daemon.states import State
+from tools.synth.generate import generate
+
+MODEL = PROJECT_ROOT / "models" / "binpick-pens.int8.onnx"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("daemon") / "rec"
+    generate(out, 1, seed=77, preset="paper", progress=False)  # one frame, replayed in a loop
+    return out
+
+
+def write_config(folder: Path, recording: Path, port: int, extra: str = "", fps: float = 10.0) -> Path:
+    cfg = folder / "cell.toml"
+    cfg.write_text(f'[camera.replay]\npath = "{recording}"\nfps = {fps}\n[detector]\nmodel = "{MODEL}"\n'
+                   f'[status]\nport = {port}\n{extra}')
+    return cfg
+
+
+def get_json(port: int, path: str) -> object:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=2) as r:
+        return json.loads(r.read())
+
+
+def start(cfg: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "daemon", "--config", str(cfg)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def wait_for(port: int, state: str, timeout_s: float = 40.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    last: dict = {}
+    while time.monotonic() < deadline:
+        try:
+            last = get_json(port, "/api/status")  # type: ignore[assignment]
+            if last.get("state") == state:
+                return last
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"state {state!r} not reached: last status {last}")
+
+
+@pytest.fixture(scope="module")
+def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The daemon as a subprocess on the recording: its published targets, then SIGTERM."""
+    port = free_port()
+    proc = start(write_config(tmp_path_factory.mktemp("run"), scene, port))
+    try:
+        wait_for(port, "ready")
+        targets = get_json(port, "/api/targets")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/snapshot.jpg", timeout=2) as r:
+            snapshot_type = r.headers["Content-Type"]
+    finally:
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=10)
+        stopped_in = time.monotonic() - t0
+        _, err = proc.communicate()
+    truth = [o for f in Recording(scene) for o in f.objects if not o.difficult]
+    pairs = []
+    for t in targets:  # type: ignore[union-attr]
+        best = min(truth, key=lambda o: np.linalg.norm(np.subtract(t["position_mm"], o.position_mm)))
+        d = abs(t["yaw_deg"] - best.yaw_deg) % 180
+        pairs.append((float(np.linalg.norm(np.subtract(t["position_mm"], best.position_mm))), min(d, 180 - d)))
+    return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type}
+
+
+def test_daemon_publishes_targets_at_the_true_positions_and_stops_on_sigterm(daemon_run: dict) -> None:
+    assert daemon_run["code"] == 0 and daemon_run["stopped_in"] <= 2.0, daemon_run["stderr"]
+    assert "READY" in daemon_run["stderr"] and "stopped" in daemon_run["stderr"]
+    assert daemon_run["snapshot"] == "image/jpeg"
+    assert daemon_run["pairs"] and all(err <= 5.0 for err, _ in daemon_run["pairs"]), daemon_run["pairs"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 4 acceptance not met yet: the shipped model's box angles are "
+                                       "off by up to ~5° on some pens (eval: mean yaw error 2.3°)")
+def test_daemon_targets_yaw_within_2_degrees(daemon_run: dict) -> None:
+    assert all(yaw <= 2.0 for _, yaw in daemon_run["pairs"]), daemon_run["pairs"]
+
+
+def test_missing_model_fails_before_ready(scene: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f'[camera.replay]\npath = "{scene}"\n[detector]\nmodel = "{tmp_path / "none.onnx"}"\n')
+    proc = subprocess.run([sys.executable, "-m", "daemon", "--config", str(cfg)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 1 and "model file missing" in proc.stderr and "ready" not in proc.stderr.lower()
+
+
+def test_malformed_config_names_file_and_key(tmp_path: Path) -> None:
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text('[picking]\norder = "fastest"\n')
+    proc = subprocess.run([sys.executable, "-m", "daemon", "--config", str(cfg)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and f"{cfg}: picking.order: expected one of" in proc.stderr
+
+
+def _service(tmp_path: Path, scene: Path, extra: str = "", factory=None) -> Service:
+    config = load_config(write_config(tmp_path, scene, free_port(), extra))
+    return Service(config, camera_factory=factory)
+
+
+def test_camera_disconnect_is_reported_within_a_second_and_recovers(scene: Path, tmp_path: Path) -> None:
+    service = _service(tmp_path, scene, "[camera]\nreconnect_s = [1.0, 1.0]\n",
+                       factory=lambda: ReplayCamera(scene, fps=20, faults=ReplayFaults(disconnect_after=6)))
+    runner = threading.Thread(target=service.run, daemon=True)
+    runner.start()
+    try:
+        deadline = time.monotonic() + 20
+        seen_fault = last_ready = None
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            if service.state is State.READY and seen_fault is None:
+                last_ready = now
+            if service.state is State.CAMERA_FAULT and seen_fault is None:
+                seen_fault = now
+            if seen_fault and service.state is State.READY:
+                break
+            time.sleep(0.01)
+        assert seen_fault is not None and last_ready is not None, "camera fault never reported"
+        assert seen_fault - last_ready <= 1.0  # frames came every 50 ms until the disconnect
+        assert service.state is State.READY, "targets did not resume after the reconnect"
+        assert service.faults()["camera"] >= 1
+    finally:
+        service.stop()
+        runner.join(5)
+
+
+def test_hidden_marker_still_publishes_and_moved_markers_report_drift(scene: Path, tmp_path: Path) -> None:
+    rec = Recording(scene)
+    frame = rec.read(0)
+    corners = MarkerDetector(rec.info.board).detect(frame.color)
+    cal = tmp_path / "calibration.json"
+    save_calibration(Calibration(MarkerBaseline({i: tuple(c) for i, c in marker_centres(corners).items()},
+                                                (640, 480))), cal)
+    service = _service(tmp_path, scene, f'[calibration]\npath = "{cal}"\n')
+    assert service.process(frame.color, frame.depth, frame.K, 0.0).state is State.READY
+    hidden = frame.color.copy()
+    quad = corners[1].astype(np.int32)
+    cv2.fillConvexPoly(hidden, quad, (60, 60, 60))  # the robot arm over marker 1
+    cycle = service.process(hidden, frame.depth, frame.K, 0.0)
+    assert cycle.state is State.READY and cycle.targets and "hidden" in cycle.message
+    bumped = cv2.warpAffine(frame.color, np.float32([[1, 0, 6], [0, 1, 2]]), (640, 480))  # camera knocked
+    cycle = service.process(bumped, frame.depth, frame.K, 0.0)
+    assert cycle.state is State.DRIFT and cycle.targets == []
+
+
+def test_missing_depth_over_an_object_gives_a_low_confidence_target(scene: Path, tmp_path: Path) -> None:
+    rec = Recording(scene)
+    frame = rec.read(0)
+    first = _service(tmp_path, scene).process(frame.color, frame.depth, frame.K, 0.0)
+    assert first.targets and not any(t.low_confidence for t in first.targets)
+    lowest = first.targets[-1]  # highest first: the last one lies lowest, on the floor
+    service = _service(tmp_path, scene, f"[pose]\npart_top_height_mm = {lowest.position_mm[2]:.1f}\n")
+    result = service.perception.process(frame.color, frame.depth, frame.K)
+    outline = roi_to_image(np.linalg.inv(result.view.H), rbox_to_corners(lowest.rbox_roi))
+    holed = frame.depth.copy()
+    cv2.fillConvexPoly(holed, np.rint(outline).astype(np.int32), 0)
+    cycle = service.process(frame.color, holed, frame.K, 0.0)
+    flagged = [t for t in cycle.targets if t.low_confidence]
+    assert len(flagged) == 1 and flagged[0].position_mm[2] == pytest.approx(lowest.position_mm[2], abs=0.1)
+    assert np.linalg.norm(np.subtract(flagged[0].position_mm[:2], lowest.position_mm[:2])) < 3.0
