@@ -1,9 +1,9 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
-markers → ROI (homography, board pose) → warp → network → decode + NMS → back to the image (paper Eq. 8) →
-pose of every detection; each stage timed. With a commissioning baseline the markers are also checked for
-drift: moved markers, or fewer than two agreeing, stop the cycle before detection; hidden markers with the
-visible ones agreeing use the baseline's homography.
+markers → ROI (homography, board pose) → warp → network → decode + NMS + edge angle refinement → back to
+the image (paper Eq. 8) → pose of every detection; each stage timed. With a commissioning baseline the
+markers are also checked for drift: moved markers, or fewer than two agreeing, stop the cycle before
+detection; hidden markers with the visible ones agreeing use the baseline's homography.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from daemon.board import Board
 from daemon.calibration import MarkerBaseline
 from daemon.detect.detector import Detector
 from daemon.detect.postprocess import Detections
+from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.geometry.rbox import rbox_to_corners
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
@@ -84,6 +85,7 @@ class Perception:
         loc, conf = self.detector.infer(roi)
         t3 = time.perf_counter()
         det = self.detector.decode(loc, conf)
+        det = replace(det, boxes=refine_angles(roi, det.boxes))
         t4 = time.perf_counter()
         poses = self._poses(det, view, depth, K)
         t5 = time.perf_counter()
