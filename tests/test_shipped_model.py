@@ -73,3 +73,20 @@ def test_fresh_generated_scenes(detector: Detector, tmp_path: Path) -> None:
                 else len(result.detections)
     assert total > 15
     assert found / total >= 0.9 and false <= 0.1 * total
+
+
+def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
+    from tools.cli import main as cli
+
+    generate(tmp_path / "rec", 2, seed=5, preset="paper", progress=False)
+    out = tmp_path / "bench.json"
+    assert cli(["bench", "--dataset", str(tmp_path / "rec"), "--model", str(SHIPPED), "--json", str(out),
+                "--frames", "8"]) == 0
+    import json
+
+    report = json.loads(out.read_text())
+    assert set(report) >= {"frames", "threads", "stages_ms", "fps", "model", "prior_matching_s_per_1000_images"}
+    assert set(report["stages_ms"]) == {"markers", "warp", "infer", "decode_nms", "pose", "total"}
+    assert all(set(v) == {"median", "p95"} and v["median"] >= 0 for v in report["stages_ms"].values())
+    assert report["frames"] == 8 and report["threads"] == 2 and report["fps"] > 0
+    assert report["prior_matching_s_per_1000_images"] > 0

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("tools.train_cmd", "train a DRBox-v2 detector (needs the train extra)"),
     "export": ("tools.export_cmd", "export a checkpoint to ONNX fp32 + int8 with model cards (train extra)"),
     "eval": ("tools.eval_cmd", "evaluate a model on labelled data: AP11 (Table 2), pose errors (Table 3), plots"),
+    "bench": ("tools.bench_cmd", "time the perception cycle per stage (FORMATS.md §4)"),
     "demo": ("tools.demo", "generate a small scene set and show a preview (the README's run command)"),
     "record": ("tools.record_cmd", "record the configured camera (OAK-D, RealSense or replay) into a recording"),
 }
