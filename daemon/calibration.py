@@ -6,7 +6,6 @@ start and on SIGHUP. A missing or corrupt file is reported with its path and the
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 from daemon import __version__
 from daemon.atomic import write_bytes_atomic, write_json_atomic
 from daemon.board import ROI_MARKER_IDS
-from daemon.config import ConfigError, from_mapping
+from daemon.config import load_tagged_json
 
 CALIBRATION_FORMAT = "binpick-calibration/1"
 
@@ -79,18 +78,8 @@ class Calibration:
 def load_calibration(path: str | Path) -> Calibration:
     """Read and validate a calibration file."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file missing (run `binpick calibrate`)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{path}: not a readable JSON calibration ({e})") from None
-    if not isinstance(data, dict) or data.get("format") != CALIBRATION_FORMAT:
-        raise CalibrationError(f"{path}: format: expected {CALIBRATION_FORMAT!r}")
-    try:
-        cal = from_mapping(Calibration, data, file=path)
-    except ConfigError as e:
-        raise CalibrationError(str(e)) from None
+    cal = load_tagged_json(path, Calibration, CALIBRATION_FORMAT, CalibrationError, "calibration",
+                           " (run `binpick calibrate`)")
     if cal.baseline is not None and not all(i in cal.baseline.centres_px for i in ROI_MARKER_IDS):
         raise CalibrationError(f"{path}: baseline.centres_px: markers 0..3 are all needed")
     if cal.robot is not None:

@@ -7,6 +7,7 @@ it takes to add a configuration key. Relative paths are resolved against the con
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 import types
 from dataclasses import dataclass, field
@@ -171,6 +172,24 @@ def load_config(path: str | Path) -> Config:
     if config.roi.size_px < 32:
         raise ConfigError(path, "roi.size_px", f"expected an integer >= 32, got {config.roi.size_px}")
     return config
+
+
+def load_tagged_json(path: Path, cls: type[T], fmt: str, error: type[Exception], what: str,
+                     missing_hint: str = "") -> T:
+    """A JSON document with a ``format`` tag (model card, calibration) as dataclass ``cls``; every problem
+    raises ``error`` naming the file (and the key)."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: {what} missing{missing_hint}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{path}: not a readable JSON {what} ({e})") from None
+    if not isinstance(data, dict) or data.get("format") != fmt:
+        raise error(f"{path}: format: expected {fmt!r}")
+    try:
+        return from_mapping(cls, data, file=path)
+    except ConfigError as e:
+        raise error(str(e)) from None
 
 
 def _check_camera(camera: CameraConfig, file: Path) -> None:

@@ -7,13 +7,12 @@ input shape or prior count does not match the card, so a wrong or corrupt model 
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from daemon.atomic import write_json_atomic
-from daemon.config import ConfigError, from_mapping
+from daemon.config import load_tagged_json
 from daemon.detect.encoding import VARIANCES
 from daemon.detect.priors import PriorConfig
 
@@ -68,17 +67,8 @@ def load_card(path: str | Path) -> ModelCard:
     """Read and validate a model card."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: model card missing (every model needs its card beside it)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelError(f"{path}: not a readable JSON model card ({e})") from None
-    if not isinstance(data, dict) or data.get("format") != CARD_FORMAT:
-        raise ModelError(f"{path}: format: expected {CARD_FORMAT!r}")
-    try:
-        card = from_mapping(ModelCard, data, file=path)
-    except ConfigError as e:
-        raise ModelError(str(e)) from None
+        card = load_tagged_json(path, ModelCard, CARD_FORMAT, ModelError, "model card",
+                                " (every model needs its card beside it)")
     except ValueError as e:  # PriorConfig's own geometry checks
         raise ModelError(f"{path}: priors: {e}") from None
     if not card.classes:
