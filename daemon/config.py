@@ -139,6 +139,20 @@ class CalibrationConfig:
 
 
 @dataclass(frozen=True)
+class SnapshotConfig:
+    """Where and when snapshots are written."""
+
+    dir: Path | None = None
+    """Folder for snapshots; "" (default) disables them."""
+    every_n_cycles: int = 0
+    """Also save every N-th cycle; 0 never."""
+    on_states: tuple[str, ...] = ("DRIFT", "NO_MARKERS", "NONE_PICKABLE")
+    """Save the first cycle of each of these states (state names, see docs)."""
+    keep: int = 50
+    """Newest snapshots kept; older ones are deleted."""
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole binpick configuration file."""
 
@@ -151,6 +165,7 @@ class Config:
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
     status: StatusConfig = field(default_factory=StatusConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
 
 
 def load_config(path: str | Path) -> Config:

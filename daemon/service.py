@@ -30,6 +30,7 @@ from daemon.grabber import FrameGrabber
 from daemon.perception import STAGES, Perception, PerceptionResult
 from daemon.picking import AvoidList, Candidate, Outcome, select_picks
 from daemon.sdnotify import Notifier
+from daemon.snapshots import Snapshots
 from daemon.states import State
 from daemon.status_http import Metric, StatusServer
 
@@ -91,6 +92,7 @@ class Service:
         self.grabber = FrameGrabber(camera_factory or (lambda: make_camera(config.camera)),
                                     backoff_s=config.camera.reconnect_s)
         self.avoid = AvoidList(cycles=config.picking.avoid_cycles)
+        self.snapshots = Snapshots(config.snapshots, config.board, self.detector.size)
         self.notifier = Notifier()
         self.status_server = (StatusServer(_StatusView(self), config.status.bind, config.status.port)
                               if config.status.enabled else None)
@@ -170,6 +172,9 @@ class Service:
         count, frame = got
         self._trigger_time = None
         cycle = self.process(frame.color, frame.depth, frame.K, frame.timestamp_s)
+        self.snapshots.after_cycle(cycle.number, cycle.state.name, frame.color, frame.depth, frame.K,
+                                   {"state": cycle.state.name, "message": cycle.message,
+                                    "targets": [t.to_json() for t in cycle.targets]})
         for listener in self.listeners:
             listener(cycle)
         self._heartbeat()
@@ -220,7 +225,7 @@ class Service:
 
     def faults(self) -> dict[str, int]:
         """Fault counts by kind since start."""
-        return {"camera": self.grabber.faults, **self.counters.faults}
+        return {"camera": self.grabber.faults, "snapshot": self.snapshots.failures, **self.counters.faults}
 
     def report_failed_pick(self, position_mm: tuple[float, float, float]) -> None:
         """The robot could not pick here: avoid this spot for a few cycles."""

@@ -197,3 +197,34 @@ def test_missing_depth_over_an_object_gives_a_low_confidence_target(scene: Path,
     flagged = [t for t in cycle.targets if t.low_confidence]
     assert len(flagged) == 1 and flagged[0].position_mm[2] == pytest.approx(lowest.position_mm[2], abs=0.1)
     assert np.linalg.norm(np.subtract(flagged[0].position_mm[:2], lowest.position_mm[:2])) < 3.0
+
+
+def test_snapshots_replay_to_the_same_targets_and_are_bounded(scene: Path, tmp_path: Path) -> None:
+    snaps = tmp_path / "snaps"
+    service = _service(tmp_path, scene, f'[snapshots]\ndir = "{snaps}"\nkeep = 2\n')
+    frame = Recording(scene).read(0)
+    written = []
+    for _ in range(4):
+        service.snapshots.request()
+        cycle = service.process(frame.color, frame.depth, frame.K, 0.0)
+        written.append(service.snapshots.after_cycle(cycle.number, cycle.state.name, frame.color, frame.depth,
+                                                     frame.K, {"targets": [t.to_json() for t in cycle.targets]}))
+    assert len([p for p in snaps.iterdir() if p.is_dir()]) <= 2
+    latest = written[-1]
+    again = Service(load_config(write_config(tmp_path, latest, free_port())))
+    replayed = Recording(latest).read(0)
+    assert replayed.extra["binpick_snapshot"]["reason"] == "request"
+    result = again.process(replayed.color, replayed.depth, replayed.K, 0.0)
+    assert [t.to_json() for t in result.targets] == replayed.extra["binpick_snapshot"]["targets"]
+
+
+def test_a_failing_snapshot_disk_loses_the_snapshot_not_the_cycle(scene: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    service = _service(tmp_path, scene, f'[snapshots]\ndir = "{blocker / "snaps"}"\n')
+    frame = Recording(scene).read(0)
+    service.snapshots.request()
+    cycle = service.process(frame.color, frame.depth, frame.K, 0.0)
+    assert service.snapshots.after_cycle(cycle.number, cycle.state.name, frame.color, frame.depth, frame.K,
+                                         {}) is None
+    assert service.faults()["snapshot"] == 1 and cycle.state is State.READY
