@@ -28,23 +28,56 @@ def detector_parameters() -> cv2.aruco.DetectorParameters:
 
 
 class MarkerDetector:
-    """Finds the board's markers in a colour image."""
+    """Finds the board's markers in a colour image; with a hint of where they were, looks there first."""
 
     def __init__(self, board: Board) -> None:
         self.board = board
         self._detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters())
 
-    def detect(self, image: np.ndarray) -> dict[int, np.ndarray]:
-        """Marker id → (4, 2) float corners (TL, TR, BR, BL) for the board's markers found in ``image``."""
+    def detect(self, image: np.ndarray, near: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """Marker id → (4, 2) float corners (TL, TR, BR, BL) for the board's markers found in ``image``.
+
+        ``near`` (id → corners from a previous frame) makes detection search a window around each of those
+        markers only, ~10× faster; if any of them is not found there, the whole image is searched.
+        """
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        corners, ids, _ = self._detector.detectMarkers(gray)
+        found: dict[int, np.ndarray] = {}
+        if near:
+            for mid, quad in near.items():
+                found.update(self._in_window(gray, quad, mid))
+        if not near or not all(mid in found for mid in near):
+            found = self._search(gray, (0, 0))
+        return {mid: _refine_corners(gray, quad) for mid, quad in found.items()}
+
+    def _in_window(self, gray: np.ndarray, quad: np.ndarray, marker_id: int) -> dict[int, np.ndarray]:
+        side = float(np.max(np.ptp(quad, axis=0)))
+        x0, y0 = np.maximum(np.floor(quad.min(axis=0) - side).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(quad.max(axis=0) + side).astype(int) + 1, gray.shape[::-1])
+        if x0 >= x1 or y0 >= y1:
+            return {}
+        found = self._search(gray[y0:y1, x0:x1], (x0, y0))
+        return {marker_id: found[marker_id]} if marker_id in found else {}
+
+    def _search(self, gray: np.ndarray, offset: tuple[int, int]) -> dict[int, np.ndarray]:
+        corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(gray))
         found: dict[int, np.ndarray] = {}
         if ids is None:
             return found
         for c, i in zip(corners, ids.ravel(), strict=True):
             if int(i) in self.board.markers and int(i) not in found:
-                found[int(i)] = c.reshape(4, 2).astype(np.float64)
+                found[int(i)] = c.reshape(4, 2).astype(np.float64) + offset
         return found
+
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+
+
+def _refine_corners(gray: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """Sub-pixel corners refined on the whole image, so that the result does not depend on where the search
+    ran (a window or the full frame) and replays of a frame give the same ROI."""
+    pts = np.ascontiguousarray(quad, dtype=np.float32).reshape(-1, 1, 2)
+    cv2.cornerSubPix(gray, pts, (3, 3), (-1, -1), _SUBPIX_CRITERIA)
+    return pts.reshape(4, 2).astype(np.float64)
 
 
 def marker_centres(corners: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
@@ -142,9 +175,10 @@ class RoiView:
 
 
 def locate_roi(detector: MarkerDetector, image: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
-               size_px: int) -> RoiView | None:
-    """Detect the markers and resolve the ROI (board-pose fallback for hidden markers); None if impossible."""
-    corners = detector.detect(image)
+               size_px: int, near: dict[int, np.ndarray] | None = None) -> RoiView | None:
+    """Detect the markers (first ``near`` their last corners, if given) and resolve the ROI (board-pose
+    fallback for hidden markers); None if impossible."""
+    corners = detector.detect(image, near)
     centres = roi_centres(corners, detector.board, K, dist)
     if centres is None:
         return None

@@ -63,13 +63,16 @@ class Perception:
         self.dist = dist
         self.baseline = baseline
         self.drift_px = drift_px
+        self._last_corners: dict[int, np.ndarray] | None = None
+        """All markers of the last frame that had them all: where the next frame looks first."""
         c = board.roi_centres_mm()
         self.mm_per_px = float(np.linalg.norm(c[1] - c[0])) / self.size
 
     def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray) -> PerceptionResult:
         """Run the whole pipeline on one frame; an unresolved ROI gives no detections."""
         t0 = time.perf_counter()
-        view = locate_roi(self.markers, color, K, self.dist, self.size)
+        view = locate_roi(self.markers, color, K, self.dist, self.size, self._last_corners)
+        self._last_corners = dict(view.corners) if view is not None and len(view.corners) >= 4 else None
         check = None
         if self.baseline is not None and view is not None:
             check = check_markers(marker_centres(view.corners), self.baseline, self.drift_px)

@@ -103,3 +103,16 @@ def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path)
     assert np.mean(errors) <= 3.0 and np.max(errors) <= 15.0
     assert np.mean(h_errors) <= 2.0
     assert np.mean(yaw_errors) <= 1.0 and np.max(yaw_errors) < 45.0
+
+
+def test_windowed_marker_search_finds_what_the_full_search_finds(scenes: Path) -> None:
+    """Searching near the last corners is ~10× cheaper; the corners agree to a fraction of a pixel."""
+    rec = Recording(scenes)
+    detector = MarkerDetector(rec.info.board)
+    for f in rec:
+        full = detector.detect(f.color)
+        windowed = detector.detect(f.color, near=full)
+        assert set(windowed) == set(full)
+        assert max(float(np.abs(full[k] - windowed[k]).max()) for k in full) < 0.6
+        moved = {k: v + 200.0 for k, v in full.items()}  # stale hints: falls back to the whole image
+        assert set(detector.detect(f.color, near=moved)) == set(full)

@@ -72,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `binpick … | head`: the reader left, nothing more to say
+        sys.stderr.close()
+        return 0
 
 
 def _version() -> str:

@@ -1,0 +1,306 @@
+"""Thin pymodbus 3.16 adapter: the register map served over Modbus TCP and/or RTU from its own thread and loop."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+from pymodbus.constants import ExcCodes
+from pymodbus.datastore import ModbusServerContext
+from pymodbus.exceptions import NoSuchIdException
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
+
+from daemon.publish import registers as reg
+from daemon.publish.config import ModbusConfig
+from daemon.publish.handshake import Action, Handshake, TargetLike, TargetRecord
+from daemon.states import State
+
+log = logging.getLogger(__name__)
+HEARTBEAT_PERIOD_S = 0.5
+_READ_FCS = frozenset((3, 4, 23))
+_WRITE_FCS = frozenset((6, 16, 22, 23))
+_ADDR = {name: f.address for name, f in reg.FIELDS.items()}
+
+
+class CycleLike(Protocol):
+    """What publish() needs from a pipeline cycle (daemon.service's cycle fits)."""
+
+    state: State
+    message: str
+    targets: Sequence[TargetLike]
+    number: int
+
+
+def record_values(record: TargetRecord | None, status: int) -> dict[str, float]:
+    """Map fields of the target record (all zero when there is no target)."""
+    if record is None:
+        return {"target_seq": 0, "target_status": 0}
+    return {"target_seq": record.seq, "target_status": status, "target_class": record.class_id,
+            "target_rank": record.rank, "target_x": record.x_mm, "target_y": record.y_mm, "target_h": record.h_mm,
+            "target_yaw": record.yaw_deg, "target_score": record.score,
+            "target_low_confidence": int(record.low_confidence)}
+
+
+class MapStore(ModbusServerContext):
+    """The served register block: getValues/setValues and publishing all take one lock, so reads are consistent."""
+
+    def __init__(self, unit_id: int, word_order: str, on_write: Callable[[int, list[int]], list[Action]]) -> None:
+        """Hold the block for ``unit_id`` (0 = broadcast, not served); ``on_write`` runs under the lock."""
+        self.old_simulator = True  # tells pymodbus to use this object as is (its own context protocol)
+        self.simdevices = []
+        self.unit_id = unit_id
+        self.word_order = word_order
+        self.lock = threading.Lock()
+        self.block = [0] * reg.MAP_SIZE
+        self.published_at: float | None = None
+        self._on_write = on_write
+        self._writable = reg.writable_addresses()
+        self.actions: Callable[[list[Action]], None] = lambda actions: None
+
+    def _check(self, device_id: int, address: int, count: int) -> ExcCodes | None:
+        """Exception code for a request outside the map (or unit), else None."""
+        if device_id != self.unit_id:
+            raise NoSuchIdException(f"device id {device_id} not served")
+        if count < 1 or address < 0 or address + count > reg.MAP_SIZE:
+            return ExcCodes.ILLEGAL_ADDRESS
+        return None
+
+    def read(self, address: int, count: int) -> list[int]:
+        """Registers ``address..address+count`` with the live target age (caller holds the lock)."""
+        if self.published_at is not None:
+            age = reg.encode_value(reg.FIELDS["target_age"], (time.monotonic() - self.published_at) * 1000,
+                                   self.word_order)
+            self.block[_ADDR["target_age"]: _ADDR["target_age"] + 2] = age
+        return self.block[address: address + count]
+
+    async def async_getValues(self, device_id: int, func_code: int, address: int,
+                              count: int = 1) -> list[int] | list[bool] | ExcCodes:
+        """Read registers (FC3/FC4, and the read half of FC23)."""
+        if func_code not in _READ_FCS and func_code not in _WRITE_FCS:
+            return ExcCodes.ILLEGAL_FUNCTION
+        bad = self._check(device_id, address, count)
+        if bad is not None:
+            return bad
+        with self.lock:
+            return self.read(address, count)
+
+    async def async_setValues(self, device_id: int, func_code: int, address: int,
+                              values: Sequence[int] | Sequence[bool]) -> ExcCodes | None:
+        """Write registers the PLC owns; any read-only address in the range rejects the whole write (code 2)."""
+        if func_code not in _WRITE_FCS:
+            return ExcCodes.ILLEGAL_FUNCTION
+        return self.write(device_id, address, [int(v) for v in values])
+
+    def write(self, device_id: int, address: int, values: list[int]) -> ExcCodes | None:
+        """A PLC write, synchronously (the server's path; also usable in-process)."""
+        bad = self._check(device_id, address, len(values))
+        if bad is not None:
+            return bad
+        if any(a not in self._writable for a in range(address, address + len(values))):
+            return ExcCodes.ILLEGAL_ADDRESS
+        with self.lock:
+            self.block[address: address + len(values)] = [v & 0xFFFF for v in values]
+            actions = self._on_write(address, values)
+        if actions:
+            self.actions(actions)
+        return None
+
+    def device_ids(self) -> list[int]:
+        """Unit ids served."""
+        return [self.unit_id]
+
+
+class _AllowHandler(ServerRequestHandler):
+    """Connection handler that drops clients whose address is not allowed."""
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        """Accept the connection, then abort it at once when the peer is not in the allowlist."""
+        super().connection_made(transport)
+        peer = transport.get_extra_info("peername")
+        allow = self.server.allow
+        if allow and (not peer or peer[0] not in allow):
+            log.warning("modbus: refused client %s (not in allow list)", peer)
+            transport.abort()  # type: ignore[attr-defined]
+
+
+class _TcpServer(ModbusTcpServer):
+    """ModbusTcpServer with a client allowlist."""
+
+    allow: tuple[str, ...] = ()
+
+    def callback_new_connection(self) -> ServerRequestHandler:
+        """Hand each connection to the allowlist-checking handler."""
+        return _AllowHandler(self, self.trace_packet, self.trace_pdu, self.trace_connect)
+
+
+class ModbusPublisher:
+    """Serves register map v1; ``publish`` is called by the pipeline, ``on_command`` gets the PLC's actions."""
+
+    def __init__(self, config: ModbusConfig, on_command: Callable[[Action], None]) -> None:
+        """Prepare (not start) the server; ``on_command`` runs on the server thread and must not block."""
+        self.config = config
+        self.on_command = on_command
+        self.handshake = Handshake()
+        self.epoch = secrets.randbelow(0xFFFFFFFF) + 1
+        self.store = MapStore(config.unit_id, config.word_order, self._on_write)
+        self.store.actions = self._dispatch
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._servers: list[ModbusTcpServer | ModbusSerialServer] = []
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._heartbeat = 0
+        self._status: dict[str, float] = {"state": int(State.STARTING)}
+        with self.store.lock:
+            self._rebuild()
+
+    # --- register block (caller holds the lock) -------------------------------------------------
+    def _rebuild(self) -> None:
+        """Re-encode the whole read-only part of the block from the handshake and the last cycle."""
+        hs = self.handshake
+        values: dict[str, float] = {"protocol_version": reg.PROTOCOL_VERSION, "heartbeat": self._heartbeat,
+                                    "epoch": self.epoch, "detail": hs.detail, "remaining": hs.remaining,
+                                    "command_done": hs.last_counter, "command_result": hs.last_result}
+        values.update(self._status)
+        values.update(record_values(hs.current, hs.status))
+        new = reg.encode_block(values, self.config.word_order)
+        for a in reg.writable_addresses():
+            new[a] = self.store.block[a]
+        self.store.block = new
+
+    def _on_write(self, address: int, values: list[int]) -> list[Action]:
+        """A PLC write landed in the block: feed the handshake (lock held)."""
+        span = range(address, address + len(values))
+        before = self.handshake.current
+        actions: list[Action] = []
+        if _ADDR["ack_seq"] in span:
+            self.handshake.on_ack(self.store.block[_ADDR["ack_seq"]])
+        if _ADDR["command_counter"] in span:
+            actions = self.handshake.on_command(self.store.block[_ADDR["command_code"]],
+                                                self.store.block[_ADDR["command_counter"]])
+        if self.handshake.current is not before:
+            self.store.published_at = None if self.handshake.current is None else time.monotonic()
+        self._rebuild()
+        return actions
+
+    def _dispatch(self, actions: list[Action]) -> None:
+        """Hand actions to the service, never letting its errors reach pymodbus."""
+        for action in actions:
+            try:
+                self.on_command(action)
+            except Exception:
+                log.exception("modbus: on_command(%s) failed", action)
+
+    # --- pipeline side ---------------------------------------------------------------------------
+    def publish(self, cycle: CycleLike) -> TargetRecord | None:
+        """Publish one cycle: state, counts and (handshake permitting) a new target, swapped in atomically."""
+        state = State(cycle.state)
+        targets = list(cycle.targets)
+        with self.store.lock:
+            before = self.handshake.current
+            record = self.handshake.offer(targets, int(cycle.number), ready=state.publishes_picks)
+            if record is not before:
+                self.store.published_at = None if record is None else time.monotonic()
+            self._status = {"state": int(state), "cycle": int(cycle.number) & 0xFFFFFFFF,
+                            "seen": int(getattr(cycle, "seen", len(targets))),
+                            "pickable": int(getattr(cycle, "pickable", len(targets)))}
+            self._rebuild()
+        return record
+
+    def read_registers(self, address: int = 0, count: int = reg.MAP_SIZE) -> list[int]:
+        """A consistent copy of the served registers (for the status page and tests)."""
+        with self.store.lock:
+            return list(self.store.read(address, count))
+
+    # --- server thread ---------------------------------------------------------------------------
+    def start(self, timeout_s: float = 5.0) -> None:
+        """Start the server thread and wait until every configured server listens (raises on failure)."""
+        if self._thread is not None:
+            return
+        self._ready.clear()
+        self._error = None
+        self._thread = threading.Thread(target=self._run, name="modbus", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            self.stop()
+            raise TimeoutError("modbus server did not start")
+        if self._error is not None:
+            err = self._error
+            self.stop()
+            raise RuntimeError(f"modbus server failed to start: {err}") from err
+
+    def _run(self) -> None:
+        """Thread body: own event loop until stop()."""
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as exc:  # reported to start(); the thread must end quietly
+            self._error = self._error or exc
+        finally:
+            self._ready.set()
+            loop.close()
+
+    async def _serve(self) -> None:
+        """Open the servers, beat the heartbeat until cancelled, close the servers."""
+        cfg = self.config
+        try:
+            if cfg.tcp_enabled:
+                tcp = _TcpServer(self.store, address=(cfg.bind, cfg.port))
+                tcp.allow = cfg.allow
+                self._servers.append(tcp)
+                await tcp.serve_forever(background=True)
+            if cfg.rtu_enabled:
+                rtu = ModbusSerialServer(self.store, port=cfg.rtu_device, baudrate=cfg.baud, parity=cfg.parity,
+                                         stopbits=cfg.stop_bits, reconnect_delay=1.0)
+                self._servers.append(rtu)
+                await rtu.serve_forever(background=True)
+        except BaseException as exc:
+            self._error = exc
+            await self._close()
+            return
+        self._ready.set()
+        try:
+            while True:
+                await asyncio.sleep(HEARTBEAT_PERIOD_S)
+                with self.store.lock:
+                    self._heartbeat = (self._heartbeat + 1) & 0xFFFF
+                    self.store.block[_ADDR["heartbeat"]] = self._heartbeat
+        except asyncio.CancelledError:
+            pass
+        finally:
+            await self._close()
+
+    async def _close(self) -> None:
+        """Shut every server down (bounded)."""
+        for server in self._servers:
+            try:
+                await asyncio.wait_for(server.shutdown(), 0.5)
+            except Exception:
+                log.exception("modbus: shutdown failed")
+        self._servers.clear()
+
+    def stop(self) -> None:
+        """Stop the servers and the thread; returns within about 1 s."""
+        loop, thread = self._loop, self._thread
+        if loop is not None and thread is not None and thread.is_alive():
+            def cancel() -> None:
+                for task in asyncio.all_tasks(loop):
+                    task.cancel()
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(cancel)
+        if thread is not None:
+            thread.join(0.9)
+        self._thread, self._loop = None, None
+
+    @property
+    def port(self) -> int:
+        """The configured TCP port."""
+        return self.config.port

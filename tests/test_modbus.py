@@ -1,0 +1,340 @@
+"""Modbus publisher: the register map, the PLC handshake, and real clients against the real server on loopback."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from conftest import PROJECT_ROOT
+from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+
+from daemon.publish import registers as reg
+from daemon.publish.config import ModbusConfig
+from daemon.publish.handshake import Action, Handshake, next_seq
+from daemon.publish.modbus import ModbusPublisher
+from daemon.states import State
+
+UNIT = 1
+F = reg.FIELDS
+
+
+@dataclass
+class Tgt:
+    """A pick target as the pipeline hands it over."""
+
+    position_mm: tuple[float, float, float]
+    rank: int = 0
+    class_id: int = 1
+    yaw_deg: float = 12.34
+    score: float = 0.9
+    low_confidence: bool = False
+
+
+@dataclass
+class Cycle:
+    """A pipeline cycle as publish() reads it."""
+
+    number: int
+    targets: list[Tgt] = field(default_factory=list)
+    state: State = State.READY
+    message: str = ""
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def publisher() -> Iterator[tuple[ModbusPublisher, list[Action]]]:
+    """A started TCP publisher on a free loopback port and the list its commands land in."""
+    actions: list[Action] = []
+    pub = ModbusPublisher(ModbusConfig(enabled=True, port=free_port(), unit_id=UNIT), actions.append)
+    pub.start()
+    yield pub, actions
+    pub.stop()
+
+
+@pytest.fixture
+def client(publisher: tuple[ModbusPublisher, list[Action]]) -> Iterator[ModbusTcpClient]:
+    """A connected sync pymodbus TCP client."""
+    c = ModbusTcpClient("127.0.0.1", port=publisher[0].port, timeout=2, retries=0)
+    assert c.connect()
+    yield c
+    c.close()
+
+
+def read_map(c: ModbusTcpClient) -> dict[str, float]:
+    """The whole map in one FC3 request, decoded."""
+    r = c.read_holding_registers(0, count=reg.MAP_SIZE, device_id=UNIT)
+    assert not r.isError(), r
+    return reg.decode_block(r.registers)
+
+
+def command(c: ModbusTcpClient, code: int, counter: int) -> None:
+    """Write code and counter in one FC16 request."""
+    assert not c.write_registers(F["command_code"].address, [code, counter], device_id=UNIT).isError()
+
+
+# --- pure parts ------------------------------------------------------------------------------------
+
+def test_docs_are_generated_from_the_map() -> None:
+    """docs/modbus.md must equal render_markdown(); regenerate it instead of editing it."""
+    doc = PROJECT_ROOT / "docs" / "modbus.md"
+    assert doc.read_text() == reg.render_markdown(), "run: python -c 'from daemon.publish.registers import *;" \
+        " open(\"docs/modbus.md\",\"w\").write(render_markdown())'"
+
+
+def test_map_has_no_overlaps_and_fits_one_request() -> None:
+    used: set[int] = set()
+    for f in reg.MAP_V1:
+        span = set(range(f.address, f.address + f.count))
+        assert not span & used, f.name
+        used |= span
+    assert reg.MAP_SIZE <= 125
+    assert reg.writable_addresses() == {40, 41, 42}
+
+
+@pytest.mark.parametrize("order", ["big", "little"])
+@pytest.mark.parametrize(("name", "value"), [("target_x", -1234.5), ("target_yaw", 179.99), ("epoch", 0xDEADBEEF),
+                                             ("target_score", 0.873), ("heartbeat", 65535)])
+def test_encoding_round_trips(order: str, name: str, value: float) -> None:
+    regs = reg.encode_value(F[name], value, order)
+    assert len(regs) == F[name].count and all(0 <= r <= 0xFFFF for r in regs)
+    assert reg.decode_value(F[name], regs, order) == pytest.approx(value, abs=1 / F[name].scale)
+
+
+def test_word_order_high_word_first_by_default() -> None:
+    assert reg.encode_value(F["epoch"], 0x12345678) == [0x1234, 0x5678]
+    assert reg.encode_value(F["epoch"], 0x12345678, "little") == [0x5678, 0x1234]
+    assert reg.encode_value(F["target_x"], -0.1) == [0xFFFF, 0xFFFF]
+
+
+def test_handshake_never_overwrites_unacked_nor_reissues_acked() -> None:
+    hs = Handshake()
+    a, b = Tgt((0, 0, 10)), Tgt((100, 0, 10))
+    r1 = hs.offer([a, b], 1)
+    assert r1 is not None and r1.seq == 1 and r1.x_mm == 0
+    assert hs.offer([b], 2) is r1  # unacked: kept although it is gone
+    assert not hs.on_ack(7) and hs.on_ack(1) and not hs.on_ack(1)
+    assert hs.offer([a, b], 3) is r1  # acked, no "next" yet
+    assert hs.on_command(2, 1) == [Action("next")]
+    r2 = hs.offer([Tgt((2, 1, 10)), b], 4)  # the acked object (moved 2 mm) is skipped
+    assert r2 is not None and r2.seq == 2 and r2.x_mm == 100
+
+
+def test_handshake_commands_act_once_per_counter_change() -> None:
+    hs = Handshake()
+    assert hs.on_command(1, 0) == []  # counter starts at 0
+    assert hs.on_command(1, 1) == [Action("trigger")]
+    assert hs.on_command(1, 1) == [] and hs.on_command(6, 1) == []
+    assert hs.on_command(6, 2) == [Action("snapshot")]
+    assert hs.on_command(3, 3) == [] and hs.last_result == 3  # pick_done without an acked target
+    r = hs.offer([Tgt((5, 6, 7))], 1)
+    assert r is not None
+    assert hs.on_command(2, 4) == [] and hs.last_result == 3  # next before ack
+    hs.on_ack(r.seq)
+    assert hs.on_command(4, 5) == [Action("pick_failed", (5.0, 6.0, 7.0))]
+    assert hs.on_command(99, 6) == [] and hs.last_result == 2
+    assert hs.on_command(5, 7) == [Action("reset")] and hs.current is None
+    assert hs.offer([Tgt((5, 6, 7))], 2) is not None  # reset forgets the acknowledged position
+
+
+def test_sequence_numbers_wrap_and_skip_zero() -> None:
+    assert next_seq(0) == 1 and next_seq(65534) == 65535 and next_seq(65535) == 1
+
+
+def test_not_ready_withholds_new_targets() -> None:
+    hs = Handshake()
+    assert hs.offer([Tgt((1, 2, 3))], 1, ready=False) is None
+    assert hs.detail == 4
+
+
+# --- real server, real clients -------------------------------------------------------------------
+
+def test_client_reads_map_sees_target_acks_and_commands(publisher, client) -> None:
+    pub, actions = publisher
+    m = read_map(client)
+    assert m["protocol_version"] == reg.PROTOCOL_VERSION and m["epoch"] == pub.epoch != 0
+    assert m["state"] == State.STARTING and m["target_seq"] == 0
+    pub.publish(Cycle(5, [Tgt((123.4, -56.7, 30.2), class_id=2, yaw_deg=-33.25, score=0.875, low_confidence=True)]))
+    m = read_map(client)
+    assert m["state"] == State.READY and m["cycle"] == 5 and m["seen"] == 1
+    assert (m["target_seq"], m["target_status"], m["target_class"]) == (1, 1, 2)
+    assert (m["target_x"], m["target_y"], m["target_h"]) == (123.4, -56.7, 30.2)
+    assert (m["target_yaw"], m["target_score"], m["target_low_confidence"]) == (-33.25, 0.875, 1)
+    assert 0 <= m["target_age"] < 5000 and m["detail"] == 1
+    assert not client.write_register(F["ack_seq"].address, 1, device_id=UNIT).isError()
+    m = read_map(client)
+    assert m["target_status"] == 2 and m["detail"] == 2
+    for _ in range(5):  # the same counter, re-written: acts once
+        command(client, 3, 1)
+    assert actions == [Action("pick_done", (123.4, -56.7, 30.2))]
+    command(client, 2, 2)
+    assert actions[-1] == Action("next") and len(actions) == 2
+    m = read_map(client)
+    assert (m["command_done"], m["command_result"], m["target_seq"]) == (2, 1, 0)
+    pub.publish(Cycle(6, [Tgt((123.4, -56.7, 30.2)), Tgt((200, 0, 0))]))  # acked object is not re-issued
+    m = read_map(client)
+    assert (m["target_seq"], m["target_x"]) == (2, 200.0)
+
+
+def test_reconnect_leaves_state_unchanged(publisher) -> None:
+    pub, _ = publisher
+    pub.publish(Cycle(1, [Tgt((1, 2, 3))]))
+    first = []
+    for _ in range(2):
+        c = ModbusTcpClient("127.0.0.1", port=pub.port, timeout=2, retries=0)
+        assert c.connect()
+        m = read_map(c)
+        first.append((m["epoch"], m["target_seq"], m["target_status"]))
+        c.close()
+    assert first[0] == first[1] == (pub.epoch, 1, 1)
+
+
+def test_illegal_address_and_read_only_writes_are_exceptions(publisher, client) -> None:
+    r = client.read_holding_registers(reg.MAP_SIZE, count=1, device_id=UNIT)
+    assert r.isError() and r.exception_code == 2
+    r = client.read_holding_registers(reg.MAP_SIZE - 2, count=5, device_id=UNIT)
+    assert r.isError() and r.exception_code == 2
+    r = client.write_register(F["state"].address, 3, device_id=UNIT)
+    assert r.isError() and r.exception_code == 2
+    r = client.write_registers(F["command_done"].address - 1, [1, 1], device_id=UNIT)  # ack_seq + read-only
+    assert r.isError() and r.exception_code == 2
+    assert read_map(client)["protocol_version"] == reg.PROTOCOL_VERSION
+    assert read_map(client)["ack_seq"] == 0  # the rejected write wrote nothing
+
+
+def test_garbage_bytes_do_not_hurt_other_clients(publisher, client) -> None:
+    pub, _ = publisher
+    for junk in (b"\x00" * 7, bytes(range(256)), b"\xff\xff\x00\x00\x00\x02\x01\x99", b"GET / HTTP/1.0\r\n\r\n"):
+        with socket.create_connection(("127.0.0.1", pub.port), timeout=2) as raw:
+            raw.sendall(junk)
+            time.sleep(0.05)
+    assert read_map(client)["protocol_version"] == reg.PROTOCOL_VERSION
+    fresh = ModbusTcpClient("127.0.0.1", port=pub.port, timeout=2, retries=0)
+    assert fresh.connect()
+    assert read_map(fresh)["epoch"] == pub.epoch
+    fresh.close()
+
+
+def test_heartbeat_increases(publisher, client) -> None:
+    first = read_map(client)["heartbeat"]
+    time.sleep(1.2)
+    assert read_map(client)["heartbeat"] != first
+
+
+def test_record_is_consistent_under_concurrent_publishing(publisher, client) -> None:
+    pub, _ = publisher
+    done = threading.Event()
+
+    def produce() -> None:
+        for i in range(500):
+            record = pub.publish(Cycle(i + 1, [Tgt((i * 20.5, -i * 30.0, i * 0.5), class_id=i % 50, yaw_deg=i * 0.25)]))
+            assert record is not None
+            time.sleep(0.0005)  # interleave with the reader instead of finishing before it starts
+            pub.store.write(UNIT, F["ack_seq"].address, [record.seq])
+            pub.store.write(UNIT, F["command_code"].address, [2, i % 65535 + 1])
+        done.set()
+
+    thread = threading.Thread(target=produce)
+    thread.start()
+    seen = set()
+    try:
+        for _ in range(500):
+            r = client.read_holding_registers(reg.RECORD_FIRST, count=reg.RECORD_LAST - reg.RECORD_FIRST + 1,
+                                              device_id=UNIT)
+            m = reg.decode_block(r.registers, first=reg.RECORD_FIRST)
+            if m["target_seq"] == 0:
+                assert m["target_x"] == m["target_y"] == m["target_class"] == 0
+                continue
+            i = int(m["target_seq"]) - 1
+            assert (m["target_x"], m["target_y"], m["target_h"]) == pytest.approx((i * 20.5, -i * 30.0, i * 0.5))
+            assert (m["target_class"], m["target_yaw"]) == (i % 50, pytest.approx(i * 0.25))
+            seen.add(i)
+    finally:
+        thread.join(30)
+    assert done.is_set() and len(seen) > 10, len(seen)
+
+
+def test_allowlist_refuses_other_clients() -> None:
+    pub = ModbusPublisher(ModbusConfig(enabled=True, port=free_port(), allow=("127.0.0.2",)), lambda a: None)
+    pub.start()
+    try:
+        with socket.create_connection(("127.0.0.1", pub.port), timeout=2) as raw:
+            raw.sendall(bytes([0, 1, 0, 0, 0, 6, UNIT, 3, 0, 0, 0, 1]))  # a valid FC3 request
+            try:
+                reply = raw.recv(64)
+            except ConnectionResetError:
+                reply = b""
+        assert reply == b""  # closed without an answer
+    finally:
+        pub.stop()
+
+
+def test_restart_changes_epoch_and_stop_is_quick() -> None:
+    port = free_port()
+    epochs = []
+    for _ in range(2):
+        pub = ModbusPublisher(ModbusConfig(enabled=True, port=port), lambda a: None)
+        pub.start()
+        c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+        assert c.connect()
+        epochs.append(read_map(c)["epoch"])
+        c.close()
+        t0 = time.monotonic()
+        pub.stop()
+        assert time.monotonic() - t0 < 1.0
+    assert epochs[0] != epochs[1]
+
+
+def test_mbpoll_reads_protocol_version(publisher, require_tool: Callable[[str], str]) -> None:
+    mbpoll = require_tool("mbpoll")
+    pub, _ = publisher
+    out = subprocess.run([mbpoll, "-m", "tcp", "-a", str(UNIT), "-r", "1", "-c", "10", "-t", "4", "-1", "-o", "2",
+                          "-p", str(pub.port), "127.0.0.1"], capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0, out.stdout + out.stderr
+    line = next(ln for ln in out.stdout.splitlines() if ln.strip().startswith("[1]:"))
+    assert int(line.split(":")[1].split()[0]) == reg.PROTOCOL_VERSION
+
+
+def test_rtu_over_a_pseudo_terminal_pair(tmp_path: Path, require_tool: Callable[[str], str]) -> None:
+    socat = require_tool("socat")
+    a, b = tmp_path / "a", tmp_path / "b"
+    proc = subprocess.Popen([socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pub = None
+    try:
+        deadline = time.monotonic() + 5
+        while not (a.exists() and b.exists()) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert a.exists() and b.exists(), "socat did not create the pty pair"
+        cfg = ModbusConfig(enabled=True, tcp_enabled=False, rtu_enabled=True, rtu_device=str(a), baud=19200,
+                           parity="N")
+        pub = ModbusPublisher(cfg, lambda a: None)
+        pub.start()
+        pub.publish(Cycle(3, [Tgt((10.0, 20.0, 30.0))]))
+        c = ModbusSerialClient(str(b), baudrate=19200, parity="N", stopbits=1, bytesize=8, timeout=2, retries=1)
+        assert c.connect()
+        try:
+            r = c.read_holding_registers(0, count=reg.MAP_SIZE, device_id=UNIT)
+            assert not r.isError(), r
+            m = reg.decode_block(r.registers)
+            assert m["protocol_version"] == reg.PROTOCOL_VERSION and (m["target_seq"], m["target_x"]) == (1, 10.0)
+            r = c.read_holding_registers(reg.MAP_SIZE, count=1, device_id=UNIT)
+            assert r.isError() and r.exception_code == 2
+        finally:
+            c.close()
+    finally:
+        if pub is not None:
+            pub.stop()
+        proc.terminate()
+        proc.wait(5)
