@@ -12,6 +12,7 @@ import logging
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -101,6 +102,7 @@ class Service:
         self._lock = threading.Lock()
         self.latest: Cycle | None = None
         self.state, self.message = State.STARTING, "starting"
+        self._cycle_times: deque[float] = deque(maxlen=20)
         self.counters = _Counters()
         self.started = time.monotonic()
         self.listeners: list[Callable[[Cycle], None]] = []
@@ -186,6 +188,7 @@ class Service:
         check = result.markers
         state, message, targets, rejected = self._decide(result, check, depth, K)
         self.avoid.tick()
+        self._cycle_times.append(time.monotonic())
         with self._lock:
             self.counters.cycles += 1
             self.counters.detections += len(result.detections)
@@ -222,6 +225,11 @@ class Service:
         if result.view.predicted:
             message += f"; markers {list(result.view.predicted)} hidden, taken from the board pose"
         return state, message, targets, sel.rejected
+
+    def fps(self) -> float | None:
+        """Cycles per second over the last few seconds (None before two cycles)."""
+        times = self._cycle_times
+        return round((len(times) - 1) / (times[-1] - times[0]), 2) if len(times) > 1 and times[-1] > times[0] else None
 
     def faults(self) -> dict[str, int]:
         """Fault counts by kind since start."""
@@ -271,8 +279,8 @@ class _StatusView:
             markers.update(state=c.markers.state.value, moved=list(c.markers.moved),
                            max_shift_px=round(c.markers.max_shift_px, 2))
         return {"state": s.state.name.lower(), "state_code": int(s.state), "message": s.message,
-                "cycle": c.number if c else 0,
-                "timings_ms": {k: round(v, 2) for k, v in (c.timings_ms if c else {}).items()},
+                "cycle": c.number if c else 0, "fps": s.fps(),
+                "timings_ms": {k: round(v, 2) for k, v in (c.timings_ms if c else {}).items() if k != "total"},
                 "faults": s.faults(),
                 "camera": {"backend": s.config.camera.backend, "connected": s.grabber.connected,
                            "last_error": s.grabber.last_error},
