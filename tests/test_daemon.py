@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -12,12 +14,14 @@ import sys
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from conftest import PROJECT_ROOT
+from test_status_http import run_chromium
 
 from daemon.calibration import Calibration, MarkerBaseline, save_calibration
 from daemon.camera.replay import ReplayCamera, ReplayFaults
@@ -87,6 +91,12 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
         targets = get_json(port, "/api/targets")
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/snapshot.jpg", timeout=2) as r:
             snapshot_type = r.headers["Content-Type"]
+        chromium, page = shutil.which("chromium"), {}
+        if chromium:  # the technician's view of this very daemon
+            folder = tmp_path_factory.mktemp("chromium")
+            page["dom"] = run_chromium(chromium, folder, f"http://127.0.0.1:{port}/", "--dump-dom").stdout
+            page["png"] = folder / "status.png"
+            run_chromium(chromium, folder, f"http://127.0.0.1:{port}/", f"--screenshot={page['png']}")
     finally:
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
@@ -99,7 +109,17 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
         best = min(truth, key=lambda o: np.linalg.norm(np.subtract(t["position_mm"], o.position_mm)))
         d = abs(t["yaw_deg"] - best.yaw_deg) % 180
         pairs.append((float(np.linalg.norm(np.subtract(t["position_mm"], best.position_mm))), min(d, 180 - d)))
-    return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type}
+    return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type,
+            "page": page}
+
+
+def test_status_page_of_the_running_daemon_in_chromium(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
+    require_tool("chromium")
+    dom = daemon_run["page"]["dom"]
+    assert re.search(r'<span id="state" class="ok">ready</span>', dom), dom[:2000]
+    assert re.search(r'<img[^>]* src="/snapshot\.jpg\?t=\d+"', dom), "annotated frame not shown"
+    image = cv2.imread(str(daemon_run["page"]["png"]), cv2.IMREAD_COLOR)
+    assert image is not None and len(np.unique(image.reshape(-1, 3), axis=0)) > 200
 
 
 def test_daemon_publishes_targets_and_stops_on_sigterm(daemon_run: dict) -> None:
