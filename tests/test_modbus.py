@@ -293,6 +293,7 @@ def test_restart_changes_epoch_and_stop_is_quick() -> None:
         t0 = time.monotonic()
         pub.stop()
         assert time.monotonic() - t0 < 1.0
+        assert not any(t.name == "modbus" and t.is_alive() for t in threading.enumerate())
     assert epochs[0] != epochs[1]
 
 
@@ -338,3 +339,42 @@ def test_rtu_over_a_pseudo_terminal_pair(tmp_path: Path, require_tool: Callable[
             pub.stop()
         proc.terminate()
         proc.wait(5)
+
+
+def test_handshake_memory_expires_after_memory_cycles() -> None:
+    hs = Handshake(memory_cycles=2)
+    r = hs.offer([Tgt((0, 0, 0))], 1)
+    assert r is not None and hs.on_ack(r.seq) and hs.on_command(2, 1) == [Action("next")]
+    assert hs.offer([Tgt((0, 0, 0))], 3) is None and hs.remaining == 0
+    again = hs.offer([Tgt((0, 0, 0))], 4)
+    assert again is not None and again.seq == 2
+
+
+def test_config_rejects_bad_values() -> None:
+    for bad in ({"parity": "X"}, {"word_order": "middle"}, {"unit_id": 0}, {"stop_bits": 3},
+                {"rtu_enabled": True}):
+        with pytest.raises(ValueError):
+            ModbusConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_other_unit_ids_get_gateway_exception(publisher, client) -> None:
+    r = client.read_holding_registers(0, count=1, device_id=UNIT + 1)
+    assert r.isError() and r.exception_code == 0x0B
+    assert read_map(client)["protocol_version"] == reg.PROTOCOL_VERSION
+
+
+def test_start_fails_cleanly_when_the_port_is_taken(publisher) -> None:
+    other = ModbusPublisher(ModbusConfig(enabled=True, port=publisher[0].port), lambda a: None)
+    with pytest.raises(RuntimeError):
+        other.start(timeout_s=3)
+    assert read_map_port(publisher[0].port)["epoch"] == publisher[0].epoch
+
+
+def read_map_port(port: int) -> dict[str, float]:
+    """The map read by a fresh client on ``port``."""
+    c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+    assert c.connect()
+    try:
+        return read_map(c)
+    finally:
+        c.close()

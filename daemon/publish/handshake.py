@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from daemon.publish.registers import COMMANDS
+from daemon.publish.registers import COMMANDS, MEMORY_CYCLES, SAME_OBJECT_MM
 
 RESULT_NONE, RESULT_OK, RESULT_UNKNOWN, RESULT_REJECTED = 0, 1, 2, 3
 DETAIL_IDLE, DETAIL_WAIT_ACK, DETAIL_WAIT_NEXT, DETAIL_WAIT_OBJECT, DETAIL_NOT_READY = 0, 1, 2, 3, 4
@@ -63,8 +63,8 @@ def next_seq(seq: int) -> int:
 class Handshake:
     """Handshake state; ``same_object_mm`` / ``memory_cycles`` decide when a target is an acknowledged one."""
 
-    same_object_mm: float = 15.0
-    memory_cycles: int = 20
+    same_object_mm: float = SAME_OBJECT_MM
+    memory_cycles: int = MEMORY_CYCLES
     seq: int = 0
     current: TargetRecord | None = None
     acked: bool = False

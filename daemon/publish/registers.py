@@ -8,6 +8,10 @@ from dataclasses import dataclass
 from daemon.states import State
 
 PROTOCOL_VERSION = 1
+SAME_OBJECT_MM = 15.0
+"""A target this close (x, y) to an acknowledged one is the same object."""
+MEMORY_CYCLES = 20
+"""How many cycles an acknowledged position is remembered."""
 _WIDTH = {"uint16": 1, "int16": 1, "uint32": 2, "int32": 2}
 _RANGE = {"uint16": (0, 0xFFFF), "int16": (-0x8000, 0x7FFF), "uint32": (0, 0xFFFFFFFF),
           "int32": (-0x80000000, 0x7FFFFFFF)}
@@ -195,8 +199,10 @@ used (exception 1).
 
 1. The daemon publishes a target with a new `target_seq` (≠ 0) and `target_status = 1`.
 2. The PLC reads the record in one FC3 request, checks `state = 1` (ready) and `target_seq ≠ 0`,
-   and acknowledges by writing that number to `ack_seq`. `target_status` becomes 2. An acknowledged
-   target is never handed out again; an unacknowledged one is never replaced by a different object.
+   and acknowledges by writing that number to `ack_seq`. `target_status` becomes 2. An unacknowledged
+   target is never replaced by a different object (it stays until acknowledged or `reset`, even if the
+   cell leaves `ready`: check `state` and `target_age`). An acknowledged target is not handed out again:
+   an object within {same:g} mm of it is skipped for the next {memory} cycles.
 3. After the pick the PLC reports `pick_done` (3) or `pick_failed` (4), then asks for the next target
    with `next` (2). A pick_failed position goes on the daemon's avoid list.
 
@@ -234,7 +240,8 @@ def render_markdown() -> str:
     """The text of docs/modbus.md, generated from the map table."""
     rows = [(str(f.address), f"4{f.address + 1:04d}", str(f.count), f"`{f.name}`", f.type,
              "1" if f.scale == 1 else str(f.scale), f.unit or "–", f.access, f.description) for f in MAP_V1]
-    out = [_INTRO.format(rec0=RECORD_FIRST, rec1=RECORD_LAST, last=MAP_SIZE - 1)]
+    out = [_INTRO.format(rec0=RECORD_FIRST, rec1=RECORD_LAST, last=MAP_SIZE - 1, same=SAME_OBJECT_MM,
+                        memory=MEMORY_CYCLES)]
     out.append("\n## Registers\n\nAddresses 11 and 28–39 are reserved and read 0.\n\n")
     out.append(_table(rows, ("address", "register", "count", "name", "type", "scale", "unit", "access",
                              "description")))
