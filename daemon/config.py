@@ -16,6 +16,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 from daemon.board import Board
 from daemon.picking import PickRules
+from daemon.publish.config import ModbusConfig
 
 T = TypeVar("T")
 
@@ -166,6 +167,7 @@ class Config:
     status: StatusConfig = field(default_factory=StatusConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
+    modbus: ModbusConfig = field(default_factory=ModbusConfig)
 
 
 def load_config(path: str | Path) -> Config:
@@ -240,7 +242,12 @@ def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", ba
         name: _convert(hints[name], value, file=file, key=f"{key}.{name}" if key else name, base_dir=base_dir)
         for name, value in data.items()
     }
-    obj = cls(**values)
+    try:
+        obj = cls(**values)
+    except ConfigError:
+        raise
+    except ValueError as e:  # the section's own consistency checks (__post_init__)
+        raise ConfigError(file, key, str(e)) from None
     if base_dir is not None:  # defaults of omitted keys are relative to the configuration file too
         rebased = {name: _rebase_paths(getattr(obj, name), base_dir) for name in fields if name not in data}
         obj = dataclasses.replace(obj, **rebased)  # type: ignore[type-var]

@@ -9,12 +9,14 @@ checked at start-up, so a bad install fails before READY with a clear message an
 from __future__ import annotations
 
 import logging
+import queue
 import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import cv2
@@ -30,6 +32,8 @@ from daemon.drift import MarkerCheck, MarkerState
 from daemon.grabber import FrameGrabber
 from daemon.perception import STAGES, Perception, PerceptionResult
 from daemon.picking import AvoidList, Candidate, Outcome, select_picks
+from daemon.publish.handshake import Action
+from daemon.publish.modbus import ModbusPublisher
 from daemon.sdnotify import Notifier
 from daemon.snapshots import Snapshots
 from daemon.states import State
@@ -71,6 +75,8 @@ class Cycle:
     timings_ms: dict[str, float]
     markers: MarkerCheck | None
     annotated: np.ndarray | None = None
+    seen: int = 0
+    """Objects detected (targets are the pickable ones)."""
 
 
 @dataclass
@@ -97,6 +103,8 @@ class Service:
         self.notifier = Notifier()
         self.status_server = (StatusServer(_StatusView(self), config.status.bind, config.status.port)
                               if config.status.enabled else None)
+        self._commands: queue.SimpleQueue[Action] = queue.SimpleQueue()
+        self.modbus = ModbusPublisher(config.modbus, self._commands.put) if config.modbus.enabled else None
         self._stop = threading.Event()
         self._trigger_time: float | None = None
         self._lock = threading.Lock()
@@ -136,6 +144,12 @@ class Service:
     def stop(self) -> None:
         self._stop.set()
 
+    def start_publishers(self) -> None:
+        """Open the Modbus server (raises if its port or serial device cannot be opened): before READY."""
+        if self.modbus is not None:
+            self.modbus.start()
+            self.listeners.append(self.modbus.publish)
+
     def run(self) -> None:
         """Serve until stopped (SIGTERM / SIGINT), then shut down cleanly."""
         self.grabber.start()
@@ -154,9 +168,32 @@ class Service:
             self.grabber.stop()
             if self.status_server is not None:
                 self.status_server.stop()
+            if self.modbus is not None:
+                self.modbus.stop()
             log.info("stopped")
 
+    def _handle_commands(self) -> None:
+        """Act on the PLC's commands (queued by the Modbus thread), in order, once each."""
+        while not self._commands.empty():
+            action = self._commands.get()
+            log.info("PLC command: %s", action.kind)
+            if action.kind == "trigger":
+                self.trigger()
+            elif action.kind == "pick_failed" and action.position_mm is not None:
+                self.report_failed_pick(action.position_mm)
+            elif action.kind == "snapshot":
+                self.snapshots.request()
+            elif action.kind == "reset":
+                self.avoid.entries.clear()
+
+    def _publish_state(self) -> None:
+        """Tell the publishers about a state reached without a cycle (camera fault): no targets."""
+        if self.modbus is not None:
+            self.modbus.publish(SimpleNamespace(state=self.state, message=self.message, targets=[],
+                                                number=self.counters.cycles))
+
     def _step(self, count: int) -> int:
+        self._handle_commands()
         on_demand = self.config.trigger.mode == "on_demand"
         if on_demand and self._trigger_time is None:
             self._stop.wait(0.05)
@@ -166,6 +203,7 @@ class Service:
         if got is None:
             if not self.grabber.connected:
                 self._set_state(State.CAMERA_FAULT, self.grabber.last_error or "waiting for the camera")
+                self._publish_state()
             if self.grabber.finished:
                 log.info("end of the recording: stopping")
                 self._stop.set()
@@ -193,7 +231,7 @@ class Service:
             self.counters.cycles += 1
             self.counters.detections += len(result.detections)
             cycle = Cycle(self.counters.cycles, frame_time, state, message, targets, rejected, result.timings_ms,
-                          check, _annotate(result, targets, state))
+                          check, _annotate(result, targets, state), len(result.detections))
             self.latest = cycle
         self._set_state(state, message)
         return cycle

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import PROJECT_ROOT
+from pymodbus.client import ModbusTcpClient
 from test_status_http import run_chromium
 
 from daemon.calibration import Calibration, MarkerBaseline, save_calibration
@@ -29,6 +30,7 @@ from daemon.config import load_config
 from daemon.geometry.rbox import rbox_to_corners
 from daemon.markers import MarkerDetector, marker_centres
 from daemon.pose import roi_to_image
+from daemon.publish import registers as reg
 from daemon.recording import Recording
 from daemon.service import Service
 from daemon.states import State
@@ -84,11 +86,21 @@ def wait_for(port: int, state: str, timeout_s: float = 40.0) -> dict:
 @pytest.fixture(scope="module")
 def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The daemon as a subprocess on the recording: its published targets, then SIGTERM."""
-    port = free_port()
-    proc = start(write_config(tmp_path_factory.mktemp("run"), scene, port))
+    port, modbus_port = free_port(), free_port()
+    proc = start(write_config(tmp_path_factory.mktemp("run"), scene, port,
+                              f"[modbus]\nenabled = true\nport = {modbus_port}\n"))
     try:
         wait_for(port, "ready")
         targets = get_json(port, "/api/targets")
+        time.sleep(0.3)  # a cycle later the first target is on the registers too
+        client = ModbusTcpClient("127.0.0.1", port=modbus_port, timeout=2)
+        assert client.connect()
+        registers = client.read_holding_registers(0, count=reg.MAP_SIZE, device_id=1).registers
+        client.close()
+        mbpoll = shutil.which("mbpoll")
+        mbpoll_out = subprocess.run([mbpoll, "-m", "tcp", "-a", "1", "-r", "13", "-c", "1", "-t", "4", "-1",
+                                     "-p", str(modbus_port), "127.0.0.1"], capture_output=True, text=True,
+                                    timeout=20).stdout if mbpoll else None
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/snapshot.jpg", timeout=2) as r:
             snapshot_type = r.headers["Content-Type"]
         chromium, page = shutil.which("chromium"), {}
@@ -110,7 +122,22 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
         d = abs(t["yaw_deg"] - best.yaw_deg) % 180
         pairs.append((float(np.linalg.norm(np.subtract(t["position_mm"], best.position_mm))), min(d, 180 - d)))
     return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type,
-            "page": page}
+            "page": page, "registers": reg.decode_block(registers), "mbpoll": mbpoll_out, "truth": truth}
+
+
+def test_the_plc_reads_a_true_target_over_modbus(daemon_run: dict) -> None:
+    r = daemon_run["registers"]
+    assert r["protocol_version"] == reg.PROTOCOL_VERSION and r["state"] == int(State.READY)
+    assert r["target_seq"] != 0 and r["target_status"] == 1  # offered, waiting for the PLC's ack
+    position = (r["target_x"], r["target_y"], r["target_h"])
+    err = min(np.linalg.norm(np.subtract(position, o.position_mm)) for o in daemon_run["truth"])
+    assert err <= 5.0, (position, err)
+
+
+def test_mbpoll_sees_the_target_sequence_number(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
+    require_tool("mbpoll")
+    line = next(ln for ln in daemon_run["mbpoll"].splitlines() if ln.strip().startswith("[13]:"))
+    assert int(line.split(":")[1].split()[0]) == daemon_run["registers"]["target_seq"] != 0
 
 
 def test_status_page_of_the_running_daemon_in_chromium(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
@@ -248,3 +275,24 @@ def test_a_failing_snapshot_disk_loses_the_snapshot_not_the_cycle(scene: Path, t
     assert service.snapshots.after_cycle(cycle.number, cycle.state.name, frame.color, frame.depth, frame.K,
                                          {}) is None
     assert service.faults()["snapshot"] == 1 and cycle.state is State.READY
+
+
+def test_the_demo_config_runs_serves_modbus_and_stops_cleanly(require_tool: Callable[[str], str]) -> None:
+    """The README's run command (`make demo` = the daemon on config/demo.toml): READY, mbpoll sees a target."""
+    mbpoll = require_tool("mbpoll")
+    proc = start(PROJECT_ROOT / "config" / "demo.toml")
+    try:
+        wait_for(8080, "ready")
+        deadline, seq = time.monotonic() + 10, 0
+        while seq == 0 and time.monotonic() < deadline:
+            out = subprocess.run([mbpoll, "-m", "tcp", "-a", "1", "-r", "13", "-c", "1", "-t", "4", "-1",
+                                  "-p", "5020", "127.0.0.1"], capture_output=True, text=True, timeout=20).stdout
+            seq = int(next(ln for ln in out.splitlines() if ln.strip().startswith("[13]:")).split(":")[1].split()[0])
+        assert seq != 0
+    finally:
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=10)
+        stopped_in = time.monotonic() - t0
+        proc.communicate()
+    assert code == 0 and stopped_in <= 2.0

@@ -61,6 +61,11 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, ModelError, CalibrationError) as e:
         log.error("cannot start: %s", e)
         return 2 if isinstance(e, ConfigError) else 1
+    try:
+        service.start_publishers()
+    except (OSError, RuntimeError) as e:
+        log.error("cannot start the Modbus server: %s", e)
+        return 1
     install_signal_handlers(service)
     if args.print_targets:
         service.listeners.append(_printer)

@@ -1,4 +1,4 @@
-"""Configuration of the Modbus publisher (wired into daemon/config.py separately)."""
+"""Configuration of the Modbus publisher (the ``[modbus]`` table of the daemon's configuration)."""
 
 from __future__ import annotations
 
