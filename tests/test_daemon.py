@@ -296,3 +296,24 @@ def test_the_demo_config_runs_serves_modbus_and_stops_cleanly(require_tool: Call
         stopped_in = time.monotonic() - t0
         proc.communicate()
     assert code == 0 and stopped_in <= 2.0
+
+
+def test_on_demand_mode_detects_once_per_trigger_on_a_later_frame(scene: Path, tmp_path: Path) -> None:
+    service = _service(tmp_path, scene, '[trigger]\nmode = "on_demand"\n')
+    cycles: list[float] = []
+    service.listeners.append(lambda c: cycles.append(time.monotonic()))
+    runner = threading.Thread(target=service.run, daemon=True)
+    runner.start()
+    try:
+        time.sleep(1.0)
+        assert cycles == []  # no trigger, no cycle
+        pressed = time.monotonic()
+        service.trigger()
+        deadline = time.monotonic() + 5
+        while not cycles and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        assert len(cycles) == 1 and cycles[0] > pressed
+    finally:
+        service.stop()
+        runner.join(5)
