@@ -1,7 +1,7 @@
 """Demo: generate a few paper-like scenes, find the markers, warp the ROI and save an annotated preview.
 
-This is what the README's run command starts until the daemon lands; it shows the data the detector is trained
-and evaluated on: the camera frame with its markers, and the 300 px ROI with the ground-truth boxes.
+It shows the data the detector is trained and evaluated on: the camera frame with its markers, and the
+300 px ROI with the ground-truth boxes (the README's picture comes from it).
 """
 
 from __future__ import annotations
