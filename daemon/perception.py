@@ -20,9 +20,8 @@ from daemon.detect.detector import Detector
 from daemon.detect.postprocess import Detections
 from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
-from daemon.geometry.rbox import rbox_to_corners
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
-from daemon.pose import Pose, camera_height_mm, metric_pose, paper_pose, roi_to_image
+from daemon.pose import Pose, camera_height_mm, metric_pose, outlines_px, paper_pose
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
@@ -44,8 +43,7 @@ class PerceptionResult:
         """Each detection's corners in camera pixels (N, 4, 2), through the inverse homography."""
         if self.view is None or not len(self.detections):
             return np.zeros((0, 4, 2))
-        H_inv = np.linalg.inv(self.view.H)
-        return np.stack([roi_to_image(H_inv, q) for q in rbox_to_corners(self.detections.boxes)])
+        return np.stack(outlines_px(np.linalg.inv(self.view.H), self.detections.boxes))
 
 
 class Perception:
@@ -102,5 +100,6 @@ class Perception:
         if self.pose_method == "paper":
             h_c = camera_height_mm(view.pose)
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
-        return [metric_pose(b, H_inv, depth, K, view.pose, others=np.delete(det.boxes, k, axis=0),
+        quads = outlines_px(H_inv, det.boxes)
+        return [metric_pose(b, H_inv, depth, K, view.pose, exclude_px=quads[:k] + quads[k + 1:],
                             fallback_height_mm=self.fallback_height_mm) for k, b in enumerate(det.boxes)]

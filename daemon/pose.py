@@ -8,6 +8,7 @@ at the box centre; kept to reproduce the reference method.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -35,10 +36,21 @@ class Pose:
     """True when the depth over the object was missing and h comes from the floor plane + part height."""
 
 
+def _homogeneous(pts: np.ndarray) -> np.ndarray:
+    """Points (N, 2) with a column of ones appended (np.c_ costs ten times more on small arrays)."""
+    return np.column_stack([pts, np.ones(len(pts))])
+
+
 def roi_to_image(H_inv: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """ROI points (N, 2) → camera pixels through the inverse ROI homography (paper Eq. 8)."""
-    q = np.c_[pts, np.ones(len(pts))] @ H_inv.T
+    q = _homogeneous(pts) @ H_inv.T
     return q[:, :2] / q[:, 2:3]
+
+
+def outlines_px(H_inv: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
+    """Each ROI box's corners (4, 2) in camera pixels, one homography product for all of them."""
+    corners = rbox_to_corners(np.asarray(boxes, dtype=np.float64).reshape(-1, 5))
+    return list(roi_to_image(H_inv, corners.reshape(-1, 2)).reshape(-1, 4, 2))
 
 
 def _quad_mask(shape: tuple[int, int], quads_px: list[np.ndarray], box: tuple[int, int, int, int]) -> np.ndarray:
@@ -75,7 +87,7 @@ def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: l
     valid = region & (values > 0)
     share = float(np.count_nonzero(valid)) / max(1, int(np.count_nonzero(region)))
     ys, xs = np.nonzero(valid)
-    return np.c_[xs + x0, ys + y0].astype(np.float64), values[valid].astype(np.float64), share
+    return np.column_stack([xs + x0, ys + y0]).astype(np.float64), values[valid].astype(np.float64), share
 
 
 def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> float:
@@ -94,7 +106,7 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> float:
 
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre and ray directions (N, 3) of pixels, in the board frame (z into the table)."""
-    dirs_cam = np.c_[px, np.ones(len(px))] @ K_inv.T
+    dirs_cam = _homogeneous(px) @ K_inv.T
     return -pose.R.T @ pose.t, dirs_cam @ pose.R
 
 
@@ -109,18 +121,18 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose,
-                *, others: np.ndarray | None = None, fallback_height_mm: float, min_valid_share: float = 0.2) -> Pose:
+                *, exclude_px: Sequence[np.ndarray] = (), fallback_height_mm: float,
+                min_valid_share: float = 0.2) -> Pose:
     """Pose from robust depth + back-projection; falls back to a known top height when depth is missing.
 
-    ``others`` are the frame's other detections (ROI rboxes): their pixels are kept out of this one's depth.
+    ``exclude_px`` are the frame's other detections as image quads (:func:`outlines_px`): their pixels are
+    kept out of this one's depth.
     """
     rbox = np.asarray(rbox, dtype=np.float64)
     inner = rbox.copy()
     inner[2] *= INNER_LENGTH
     inner[3] *= INNER_WIDTH
-    others = np.zeros((0, 5)) if others is None else np.asarray(others, dtype=np.float64).reshape(-1, 5)
-    exclude = [roi_to_image(H_inv, q) for q in rbox_to_corners(others)]
-    px, z, share = object_depth_pixels(depth_mm, roi_to_image(H_inv, rbox_to_corners(inner)), exclude)
+    px, z, share = object_depth_pixels(depth_mm, roi_to_image(H_inv, rbox_to_corners(inner)), list(exclude_px))
     K_inv = np.linalg.inv(K)
     origin, centre_dir = _ray_to_board(pose, K_inv, roi_to_image(H_inv, rbox[None, :2]))
     # the long axis: two points on it, back-projected onto the board plane first to get its direction
@@ -131,7 +143,7 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     if low:
         h = fallback_height_mm
     else:
-        points = (z[:, None] * (np.c_[px, np.ones(len(px))] @ K_inv.T) - pose.t) @ pose.R  # board frame
+        points = (z[:, None] * (_homogeneous(px) @ K_inv.T) - pose.t) @ pose.R  # board frame
         guess = _on_height(origin, centre_dir, float(np.median(-points[:, 2])))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
         axis = (ends[1] - ends[0])[:2] / max(np.linalg.norm((ends[1] - ends[0])[:2]), 1e-9)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
-from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, paper_pose
+from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, outlines_px, paper_pose
 from daemon.recording import Recording
 from tools.synth.generate import generate
 
@@ -93,7 +93,8 @@ def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path)
             if o.difficult:
                 continue
             p = metric_pose(boxes[k], np.linalg.inv(H), f.depth, f.K, board_pose,
-                            others=np.delete(boxes, k, axis=0), fallback_height_mm=20.0)
+                            exclude_px=outlines_px(np.linalg.inv(H), np.delete(boxes, k, axis=0)),
+                            fallback_height_mm=20.0)
             e = np.subtract(p.position_mm, o.position_mm)
             errors.append(np.linalg.norm(e))
             h_errors.append(abs(e[2]))
