@@ -319,3 +319,13 @@ def test_check_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
         cli_main(["config", "check"])
     assert info.value.code == 2
     assert "FILE" in capsys.readouterr().err
+
+
+def test_config_check_summarises_what_a_technician_needs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = write(tmp_path, '[camera]\nbackend = "oak"\n[camera.oak]\ndevice_id = "1844301"\n'
+                          '[modbus]\nenabled = true\nport = 1502\n[detector]\nmodel = "none.onnx"\n')
+    assert cli_main(["config", "check", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "camera: oak 1844301, 640x480 at 15 fps" in out
+    assert f"detector: {tmp_path / 'none.onnx'} (file not found)" in out
+    assert "modbus: TCP 127.0.0.1:1502 unit 1" in out and "status page: http://127.0.0.1:8080/" in out

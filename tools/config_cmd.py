@@ -45,11 +45,24 @@ def summary(config: Config) -> list[str]:
         found = "" if r.path.is_dir() else " (folder not found)"
         camera = f"camera: replay of {r.path}{found}, {'looping' if r.loop else 'once'}, {pacing}"
     else:
-        camera = f"camera: {cam.backend} (first device found)"
+        device = cam.oak.device_id if cam.backend == "oak" else cam.realsense.serial
+        stream = cam.oak if cam.backend == "oak" else cam.realsense
+        camera = (f"camera: {cam.backend} {device or '(first device found)'}, "
+                  f"{stream.width}x{stream.height} at {stream.fps} fps")
     b = config.board
     centres = ", ".join(f"{i}: ({x:g}, {y:g})" for i, (x, y) in sorted(b.markers.items()))
-    return [
+    d, m, st = config.detector, config.modbus, config.status
+    model = f"detector: {d.model}" + ("" if d.model.is_file() else " (file not found)")
+    lines = [
         camera,
         f"board: {b.dictionary}, markers {b.marker_size_mm:g} mm, centres (mm) {centres}",
         f"roi: {config.roi.size_px} x {config.roi.size_px} px",
+        model,
+        f"pose: {config.pose.method}; picking: {config.picking.order} first, min score {config.picking.min_score:g}",
+        f"trigger: {config.trigger.mode}",
+        f"status page: http://{st.bind}:{st.port}/" if st.enabled else "status page: off",
+        (f"modbus: TCP {m.bind}:{m.port} unit {m.unit_id}" if m.enabled and m.tcp_enabled else "modbus: TCP off")
+        + (f", RTU {m.rtu_device} {m.baud} {m.parity}" if m.enabled and m.rtu_enabled else ""),
+        f"calibration: {config.calibration.path or 'none (uncommissioned: no drift check)'}",
     ]
+    return lines
