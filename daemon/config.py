@@ -154,6 +154,18 @@ class SnapshotConfig:
 
 
 @dataclass(frozen=True)
+class RtdeConfig:
+    """The UR robot over RTDE (needs the board → robot calibration) and the supervision timing."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    timeout_s: float = 2.0
+    """A worker that does not answer within this is killed and restarted."""
+    restart_s: float = 2.0
+    """Wait before starting a new worker after a failure."""
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole binpick configuration file."""
 
@@ -168,6 +180,7 @@ class Config:
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
     modbus: ModbusConfig = field(default_factory=ModbusConfig)
+    rtde: RtdeConfig = field(default_factory=RtdeConfig)
 
 
 def load_config(path: str | Path) -> Config:

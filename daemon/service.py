@@ -24,7 +24,7 @@ import numpy as np
 
 from daemon import __version__
 from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rboxes
-from daemon.calibration import Calibration, load_calibration
+from daemon.calibration import Calibration, CalibrationError, load_calibration
 from daemon.camera import make_camera
 from daemon.config import Config
 from daemon.detect.detector import Detector
@@ -34,6 +34,7 @@ from daemon.perception import STAGES, Perception, PerceptionResult
 from daemon.picking import AvoidList, Candidate, Outcome, select_picks
 from daemon.publish.handshake import Action
 from daemon.publish.modbus import ModbusPublisher
+from daemon.publish.rtde import RtdePublisher
 from daemon.sdnotify import Notifier
 from daemon.snapshots import Snapshots
 from daemon.states import State
@@ -105,6 +106,7 @@ class Service:
                               if config.status.enabled else None)
         self._commands: queue.SimpleQueue[Action] = queue.SimpleQueue()
         self.modbus = ModbusPublisher(config.modbus, self._commands.put) if config.modbus.enabled else None
+        self.rtde = self._rtde()
         self._stop = threading.Event()
         self._trigger_time: float | None = None
         self._lock = threading.Lock()
@@ -115,6 +117,14 @@ class Service:
         self.started = time.monotonic()
         self.listeners: list[Callable[[Cycle], None]] = []
         """Publishers called after every cycle (Modbus, RTDE, the console printer)."""
+
+    def _rtde(self) -> RtdePublisher | None:
+        if not self.config.rtde.enabled:
+            return None
+        if self.calibration is None or self.calibration.robot is None:
+            raise CalibrationError(f"{self.config.calibration.path or 'calibration.path'}: robot: RTDE needs the "
+                                   "board → robot transform (binpick calibrate robot)")
+        return RtdePublisher(self.config.rtde, self.calibration.robot)
 
     def _perception(self) -> Perception:
         baseline = self.calibration.baseline if self.calibration else None
@@ -149,6 +159,9 @@ class Service:
         if self.modbus is not None:
             self.modbus.start()
             self.listeners.append(self.modbus.publish)
+        if self.rtde is not None:
+            self.rtde.start()
+            self.listeners.append(self.rtde.publish)
 
     def run(self) -> None:
         """Serve until stopped (SIGTERM / SIGINT), then shut down cleanly."""
@@ -170,6 +183,8 @@ class Service:
                 self.status_server.stop()
             if self.modbus is not None:
                 self.modbus.stop()
+            if self.rtde is not None:
+                self.rtde.stop()
             log.info("stopped")
 
     def _handle_commands(self) -> None:
@@ -271,7 +286,8 @@ class Service:
 
     def faults(self) -> dict[str, int]:
         """Fault counts by kind since start."""
-        return {"camera": self.grabber.faults, "snapshot": self.snapshots.failures, **self.counters.faults}
+        robot = {"robot": self.rtde.faults} if self.rtde is not None else {}
+        return {"camera": self.grabber.faults, "snapshot": self.snapshots.failures, **robot, **self.counters.faults}
 
     def report_failed_pick(self, position_mm: tuple[float, float, float]) -> None:
         """The robot could not pick here: avoid this spot for a few cycles."""
@@ -323,6 +339,7 @@ class _StatusView:
                 "camera": {"backend": s.config.camera.backend, "connected": s.grabber.connected,
                            "last_error": s.grabber.last_error},
                 "markers": markers, "model": s.detector.model_path.name,
+                "robot": {"enabled": s.rtde is not None, "connected": bool(s.rtde and s.rtde.connected)},
                 "uptime_s": round(time.monotonic() - s.started, 1), "version": __version__}
 
     def targets(self) -> list[dict[str, Any]]:

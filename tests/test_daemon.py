@@ -317,3 +317,11 @@ def test_on_demand_mode_detects_once_per_trigger_on_a_later_frame(scene: Path, t
     finally:
         service.stop()
         runner.join(5)
+
+
+def test_rtde_without_the_robot_calibration_fails_before_ready(scene: Path, tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, scene, free_port(), "[rtde]\nenabled = true\n")
+    proc = subprocess.run([sys.executable, "-m", "daemon", "--config", str(cfg)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 1 and "RTDE needs the board → robot transform" in proc.stderr
+    assert "ready" not in proc.stderr.lower()

@@ -126,6 +126,14 @@ class Handshake:
         self.detail = DETAIL_WAIT_NEXT
         return True
 
+    def advance(self) -> bool:
+        """Ask for the next target (PLC command 'next', or a robot's ack); refused while one is unacknowledged."""
+        if self.current is not None and not self.acked:
+            return False
+        self.current, self.acked, self.want_next = None, False, True
+        self.detail = DETAIL_WAIT_OBJECT
+        return True
+
     def on_command(self, code: int, counter: int) -> list[Action]:
         """The PLC wrote the command block; act once per counter change and return the service's actions."""
         if counter == self.last_counter:
@@ -143,11 +151,9 @@ class Handshake:
             self.detail = DETAIL_WAIT_OBJECT
             return [Action("reset")]
         if name == "next":
-            if self.current is not None and not self.acked:
+            if not self.advance():
                 self.last_result = RESULT_REJECTED
                 return []
-            self.current, self.acked, self.want_next = None, False, True
-            self.detail = DETAIL_WAIT_OBJECT
             return [Action("next")]
         if self.current is None or not self.acked:
             self.last_result = RESULT_REJECTED

@@ -1,0 +1,181 @@
+"""Targets for a UR robot over RTDE, through ur_rtde running in a supervised child process.
+
+ur_rtde holds the GIL while it connects, a controller that accepts TCP but never answers freezes every thread,
+and destroying an interface whose peer closed can abort the process (DESIGN.md). So the library lives in a
+worker process; a thread of the daemon talks to it over a pipe with a timeout, kills and restarts it when it
+does not answer, and reports ``robot disconnected`` meanwhile. The pipeline only hands over its latest cycle,
+so nothing here can stall it.
+
+Registers (upper range, clear of 47 that ur_rtde uses itself): input doubles 42–46 = x, y, z (m, robot
+base), yaw (rad about base z, for a top-down grasp), score; input ints 42 = class id, 43 = low-confidence
+flag, 44 = daemon epoch, 46 = sequence number, written last; the robot program acks in output int 36.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+import secrets
+import threading
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from daemon.calibration import RobotTransform
+from daemon.config import RtdeConfig
+from daemon.publish.handshake import Handshake, TargetRecord
+
+log = logging.getLogger("binpick.rtde")
+
+SEQ_REGISTER, ACK_REGISTER = 46, 36
+
+
+def _worker(host: str, conn: Connection) -> None:
+    """The child process: ur_rtde interfaces, serving 'write' and 'read' requests until the pipe closes."""
+    import os
+
+    import rtde_io
+    import rtde_receive
+
+    receive = rtde_receive.RTDEReceiveInterface(host, 10.0, use_upper_range_registers=True)
+    io = rtde_io.RTDEIOInterface(host, use_upper_range_registers=True)
+    conn.send(("ready", None))
+    while True:
+        try:
+            op, arg = conn.recv()
+        except EOFError:
+            os._exit(0)  # skip the destructors: with a vanished peer they can abort the process
+        try:
+            if op == "write":
+                ok = all(io.setInputDoubleRegister(int(i), float(v)) for i, v in arg["double"])
+                ok = ok and all(io.setInputIntRegister(int(i), int(v)) for i, v in arg["int"])
+                conn.send(("ok", bool(ok and receive.isConnected())))
+            else:
+                conn.send(("ok", {"connected": receive.isConnected(),
+                                  "ack": receive.getOutputIntRegister(ACK_REGISTER)}))
+        except Exception as e:  # the library raises RuntimeError on a lost socket
+            conn.send(("error", str(e)))
+
+
+class RtdePublisher:
+    """Publishes one target at a time to the robot; a new one only after the robot acknowledged the last."""
+
+    def __init__(self, config: RtdeConfig, robot: RobotTransform) -> None:
+        self.config = config
+        self.robot = robot
+        self.handshake = Handshake()
+        self.epoch = secrets.randbits(31)
+        self.connected = False
+        self.faults = 0
+        self._ctx = mp.get_context("spawn")
+        self._proc: Any = None
+        self._conn: Connection | None = None
+        self._retry_at = 0.0
+        self._written: int | None = None
+        self._lock = threading.Lock()
+        self._latest: Any = None
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _start(self) -> None:
+        parent, child = self._ctx.Pipe()
+        self._proc = self._ctx.Process(target=_worker, args=(self.config.host, child), daemon=True)
+        self._proc.start()
+        self._conn = parent
+        if not parent.poll(self.config.timeout_s * 3) or parent.recv()[0] != "ready":
+            raise TimeoutError(f"robot controller {self.config.host} did not answer")
+        self._written = None
+
+    def _call(self, op: str, arg: Any = None) -> Any:
+        assert self._conn is not None
+        self._conn.send((op, arg))
+        if not self._conn.poll(self.config.timeout_s):
+            raise TimeoutError("robot interface did not answer")
+        status, value = self._conn.recv()
+        if status != "ok":
+            raise ConnectionError(value)
+        return value
+
+    def _fail(self, reason: str) -> None:
+        if self.connected or self._proc is not None:
+            log.warning("robot disconnected: %s", reason)
+        self.faults += 1
+        self.connected = False
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(1.0)
+        self._proc, self._conn = None, None
+        self._retry_at = time.monotonic() + self.config.restart_s
+
+    def to_robot(self, record: TargetRecord) -> tuple[list[tuple[int, float]], list[tuple[int, int]]]:
+        """Register writes for one target (board mm → robot base m), the sequence number last."""
+        p = self.robot.apply(np.array([[record.x_mm, record.y_mm, -record.h_mm]]))[0] / 1000.0
+        d = np.asarray(self.robot.R) @ np.array([math.cos(math.radians(record.yaw_deg)),
+                                                 math.sin(math.radians(record.yaw_deg)), 0.0])
+        yaw = math.atan2(d[1], d[0])
+        doubles = [(42, p[0]), (43, p[1]), (44, p[2]), (45, yaw), (46, record.score)]
+        ints = [(42, record.class_id), (43, int(record.low_confidence)), (44, self.epoch), (SEQ_REGISTER, record.seq)]
+        return doubles, ints
+
+    def start(self) -> None:
+        """Run the robot side in a thread of its own: ``publish`` only hands it the latest cycle."""
+        self._thread = threading.Thread(target=self._run, name="rtde", daemon=True)
+        self._thread.start()
+
+    def publish(self, cycle: Any) -> None:
+        """Called by the pipeline after each cycle; returns at once (the robot thread picks it up)."""
+        with self._lock:
+            self._latest = cycle
+
+    def _run(self) -> None:
+        while not self._stopping.is_set():
+            with self._lock:
+                cycle = self._latest
+            if cycle is not None:
+                self.step(cycle)
+            self._stopping.wait(0.05)
+
+    def step(self, cycle: Any) -> TargetRecord | None:
+        """One round: keep the worker alive, read the robot's ack, write a new target when it is time."""
+        if self._proc is None:
+            if time.monotonic() < self._retry_at:
+                return None
+            try:
+                self._start()
+                self.connected = True
+                log.info("robot connected: %s", self.config.host)
+                if self.handshake.current is None:  # never reuse the number the robot acked last
+                    self.handshake.seq = int(self._call("read")["ack"]) & 0xFFFF
+            except (TimeoutError, EOFError, OSError) as e:
+                self._fail(str(e))
+                return None
+        try:
+            state = self._call("read")
+            if not state["connected"]:
+                raise ConnectionError("controller closed the connection")
+            if self.handshake.on_ack(int(state["ack"])):
+                self.handshake.advance()
+            record = self.handshake.offer(list(cycle.targets), int(cycle.number),
+                                          ready=bool(getattr(cycle.state, "publishes_picks", False)))
+            if record is not None and record.seq != self._written:
+                doubles, ints = self.to_robot(record)
+                if not self._call("write", {"double": doubles, "int": ints}):
+                    raise ConnectionError("write not accepted")
+                self._written = record.seq
+            return record
+        except (TimeoutError, ConnectionError, EOFError, OSError) as e:
+            self._fail(str(e))
+            return None
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(self.config.timeout_s * 4)
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(1.0)
+        self._proc, self._conn = None, None
+

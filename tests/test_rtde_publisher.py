@@ -1,0 +1,99 @@
+"""Targets to an (emulated) UR controller through the supervised ur_rtde worker: data then sequence, one
+target per robot ack, a lost controller reported and reconnected — the pipeline never waits on it."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+from test_rtde_emulator import Emulator, ur_rtde  # noqa: F401 (fixture)
+
+from daemon.calibration import RobotTransform
+from daemon.config import RtdeConfig
+from daemon.publish.rtde import RtdePublisher
+from daemon.states import State
+
+pytestmark = pytest.mark.timeout(60)
+IDENTITY = RobotTransform(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), (100.0, -50.0, 0.0))
+
+
+def cycle(n: int, *positions: tuple[float, float, float]) -> SimpleNamespace:
+    targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=30.0, score=0.9, low_confidence=False)
+               for k, p in enumerate(positions)]
+    return SimpleNamespace(state=State.READY, message="", targets=targets, number=n)
+
+
+def publish_until(pub: RtdePublisher, make: object, done: object, seconds: float = 15.0) -> None:
+    deadline = time.monotonic() + seconds
+    n = 0
+    while time.monotonic() < deadline:
+        n += 1
+        pub.step(make(n))  # type: ignore[operator]
+        if done():  # type: ignore[operator]
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not reached")
+
+
+def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+    emu = Emulator("127.0.0.5", tmp_path / "state.json")
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.5", restart_s=0.2), IDENTITY)
+    try:
+        make = lambda n: cycle(n, (200.0, 100.0, 20.0), (300.0, 150.0, 40.0))  # noqa: E731
+        publish_until(pub, make, lambda: emu.control.state()["inputs"].get("input_int_register_46", 0) != 0)
+        first = emu.control.state()["inputs"]
+        seq = first["input_int_register_46"]
+        assert first["input_double_register_42"] == pytest.approx(0.3)  # (200 + 100) mm → 0.3 m
+        assert first["input_double_register_43"] == pytest.approx(0.05)
+        assert first["input_double_register_44"] == pytest.approx(-0.02)  # 20 mm up: z into the table is −
+        assert first["input_int_register_44"] == pub.epoch
+        for _ in range(10):  # no ack yet: the target stays, the sequence does not move
+            pub.step(make(100))
+        assert emu.control.state()["inputs"]["input_int_register_46"] == seq
+        emu.control.set_outputs(output_int_register_36=seq)  # the robot program took it
+        publish_until(pub, make, lambda: emu.control.state()["inputs"]["input_int_register_46"] != seq)
+        second = emu.control.state()["inputs"]
+        assert second["input_double_register_42"] == pytest.approx(0.4)  # the other pen
+    finally:
+        pub.stop()
+        emu.stop()
+
+
+def test_a_lost_controller_is_reported_and_reconnected(ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+    emu = Emulator("127.0.0.6", tmp_path / "state.json")
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.6", timeout_s=1.0, restart_s=0.5), IDENTITY)
+    make = lambda n: cycle(n, (200.0, 100.0, 20.0))  # noqa: E731
+    try:
+        publish_until(pub, make, lambda: pub.connected and pub._written is not None)
+        emu.stop()
+        t0 = time.monotonic()
+        publish_until(pub, make, lambda: not pub.connected, seconds=10)
+        assert pub.faults >= 1
+        emu = Emulator("127.0.0.6", tmp_path / "state2.json")
+        publish_until(pub, make, lambda: pub.connected and "input_int_register_46" in emu.control.state()["inputs"],
+                      seconds=20)
+        assert time.monotonic() - t0 < 30
+    finally:
+        pub.stop()
+        emu.stop()
+
+
+def test_the_pipeline_never_waits_for_the_robot(ur_rtde: None) -> None:  # noqa: F811
+    """No controller at all on this address: publish() returns at once while the robot thread retries."""
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.7", timeout_s=0.5, restart_s=0.2), IDENTITY)
+    pub.start()
+    try:
+        slowest = 0.0
+        deadline = time.monotonic() + 3
+        n = 0
+        while time.monotonic() < deadline:
+            n += 1
+            s = time.monotonic()
+            pub.publish(cycle(n, (200.0, 100.0, 20.0)))
+            slowest = max(slowest, time.monotonic() - s)
+            time.sleep(0.01)
+        assert slowest < 0.05 and not pub.connected and pub.faults >= 1
+    finally:
+        pub.stop()
