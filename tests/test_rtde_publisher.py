@@ -97,3 +97,27 @@ def test_the_pipeline_never_waits_for_the_robot(ur_rtde: None) -> None:  # noqa:
         assert slowest < 0.05 and not pub.connected and pub.faults >= 1
     finally:
         pub.stop()
+
+
+def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: None) -> None:  # noqa: F811
+    """The freeze case of DESIGN.md: the worker hangs in ur_rtde's constructor; it is killed, not waited on."""
+    import socket
+
+    silent = socket.socket()
+    silent.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    silent.bind(("127.0.0.8", 30004))
+    silent.listen(8)  # accepts connections (the kernel does) and never says a word
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.8", timeout_s=0.5, restart_s=0.2), IDENTITY)
+    pub.start()
+    try:
+        slowest = 0.0
+        deadline = time.monotonic() + 4
+        while time.monotonic() < deadline:
+            s = time.monotonic()
+            pub.publish(cycle(1, (200.0, 100.0, 20.0)))
+            slowest = max(slowest, time.monotonic() - s)
+            time.sleep(0.01)
+        assert slowest < 0.05 and not pub.connected and pub.faults >= 1
+    finally:
+        pub.stop()
+        silent.close()
