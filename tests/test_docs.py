@@ -31,3 +31,16 @@ def test_readme_mentions_only_existing_subcommands() -> None:
     readme = (PROJECT_ROOT / "README.md").read_text()
     used = set(re.findall(r"`binpick ([a-z]+)", readme))
     assert used and used <= set(COMMANDS)
+
+
+def test_urscript_example_uses_the_registers_the_daemon_writes() -> None:
+    from daemon.publish import rtde
+
+    script = (PROJECT_ROOT / "tools" / "urscript" / "binpick_pick.script").read_text()
+    floats = {int(n) for n in re.findall(r"read_input_float_register\((\d+)\)", script)}
+    ints = {int(n) for n in re.findall(r"read_input_integer_register\((\d+)\)", script)}
+    acks = {int(n) for n in re.findall(r"write_output_integer_register\((\d+)", script)}
+    assert floats == set(rtde.POSE_REGISTERS) and ints == {rtde.EPOCH_REGISTER, rtde.SEQ_REGISTER}
+    assert acks == {rtde.ACK_REGISTER}
+    doc = (PROJECT_ROOT / "docs" / "ur3.md").read_text()
+    assert f"input int {rtde.SEQ_REGISTER}" in doc and f"output int {rtde.ACK_REGISTER}" in doc

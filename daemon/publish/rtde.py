@@ -30,7 +30,13 @@ from daemon.publish.handshake import Handshake, TargetRecord
 
 log = logging.getLogger("binpick.rtde")
 
-SEQ_REGISTER, ACK_REGISTER = 46, 36
+POSE_REGISTERS = (42, 43, 44, 45)
+"""Input doubles: x, y, z (m, robot base) and yaw (rad about base z)."""
+SCORE_REGISTER = 46
+CLASS_REGISTER, FLAG_REGISTER, EPOCH_REGISTER, SEQ_REGISTER = 42, 43, 44, 46
+"""Input ints: class id, low-confidence flag, daemon epoch, sequence number (written last)."""
+ACK_REGISTER = 36
+"""Output int the robot program writes the picked sequence number to."""
 
 
 def _worker(host: str, conn: Connection) -> None:
@@ -116,8 +122,9 @@ class RtdePublisher:
         d = np.asarray(self.robot.R) @ np.array([math.cos(math.radians(record.yaw_deg)),
                                                  math.sin(math.radians(record.yaw_deg)), 0.0])
         yaw = math.atan2(d[1], d[0])
-        doubles = [(42, p[0]), (43, p[1]), (44, p[2]), (45, yaw), (46, record.score)]
-        ints = [(42, record.class_id), (43, int(record.low_confidence)), (44, self.epoch), (SEQ_REGISTER, record.seq)]
+        doubles = [*zip(POSE_REGISTERS, (p[0], p[1], p[2], yaw), strict=True), (SCORE_REGISTER, record.score)]
+        ints = [(CLASS_REGISTER, record.class_id), (FLAG_REGISTER, int(record.low_confidence)),
+                (EPOCH_REGISTER, self.epoch), (SEQ_REGISTER, record.seq)]
         return doubles, ints
 
     def start(self) -> None:
