@@ -121,3 +121,51 @@ def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: Non
     finally:
         pub.stop()
         silent.close()
+
+
+def test_100_targets_across_a_controller_and_a_daemon_restart_are_each_picked_once_in_order(
+        ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+    """The robot program (this test) picks what the daemon publishes; picked parts leave the bin."""
+    bin_ = [(100.0 + 4 * i, 50.0 + 40 * (i % 5), 20.0) for i in range(100)]  # 100 parts, ≥ 20 mm apart
+    picked: list[tuple[float, float, float]] = []
+    config = RtdeConfig(enabled=True, host="127.0.0.9", timeout_s=1.0, restart_s=0.2)
+
+    def current_cycle(n: int) -> SimpleNamespace:
+        return cycle(n, *[p for p in bin_ if p not in picked][:3])
+
+    def robot_program(emu: Emulator, pub: RtdePublisher, until: int, seconds: float = 40.0) -> None:
+        deadline = time.monotonic() + seconds
+        last = emu.control.state()["outputs"].get("output_int_register_36", 0)
+        n = 0
+        while len(picked) < until and time.monotonic() < deadline:
+            n += 1
+            pub.publish(current_cycle(n))
+            inputs = emu.control.state()["inputs"]
+            seq = inputs.get("input_int_register_46", 0)
+            if seq and seq != last:
+                x_mm = inputs["input_double_register_42"] * 1000 - 100.0  # base → board (the test transform)
+                part = min((p for p in bin_ if p not in picked), key=lambda p: abs(p[0] - x_mm))
+                picked.append(part)
+                emu.control.set_outputs(output_int_register_36=seq)
+                last = seq
+            time.sleep(0.02)
+        assert len(picked) >= until, f"only {len(picked)} picked"
+
+    emu = Emulator("127.0.0.9", tmp_path / "a.json")
+    pub = RtdePublisher(config, IDENTITY)
+    pub.start()
+    try:
+        robot_program(emu, pub, 35)
+        emu.stop()  # the controller restarts
+        emu = Emulator("127.0.0.9", tmp_path / "b.json")
+        robot_program(emu, pub, 70)
+        pub.stop()  # the daemon restarts: a new publisher, a new epoch
+        epoch = pub.epoch
+        pub = RtdePublisher(config, IDENTITY)
+        pub.start()
+        assert pub.epoch != epoch
+        robot_program(emu, pub, 100)
+    finally:
+        pub.stop()
+        emu.stop()
+    assert picked == bin_  # every part once, in the daemon's order
