@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from daemon.geometry.iou import rbox_iou
+from daemon.geometry.iou import may_overlap, rbox_iou
 from daemon.geometry.rbox import _as_boxes
 
 
@@ -31,7 +31,6 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
     limit = len(b) if max_output is None else max_output
     order = np.argsort(-s, kind="stable")
     b, cls = b[order], cls[order]
-    reach = 0.5 * np.hypot(b[:, 2], b[:, 3])
     alive = np.ones(len(b), dtype=bool)
     kept: list[int] = []
     for i in range(len(b)):
@@ -41,8 +40,7 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
             continue
         kept.append(i)
         rest = np.flatnonzero(alive[i + 1:]) + i + 1
-        near = rest[(cls[rest] == cls[i])
-                    & (np.hypot(b[rest, 0] - b[i, 0], b[rest, 1] - b[i, 1]) < reach[rest] + reach[i])]
+        near = rest[(cls[rest] == cls[i]) & may_overlap(b[i], b[rest])]
         if len(near):
             alive[near[rbox_iou(b[i], b[near]) > iou_threshold]] = False
     return order[np.asarray(kept, dtype=np.int64)].astype(np.int64)

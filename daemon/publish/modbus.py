@@ -214,11 +214,6 @@ class ModbusPublisher:
             self._rebuild()
         return record
 
-    def read_registers(self, address: int = 0, count: int = reg.MAP_SIZE) -> list[int]:
-        """A consistent copy of the served registers (for the status page and tests)."""
-        with self.store.lock:
-            return list(self.store.read(address, count))
-
     # --- server thread ---------------------------------------------------------------------------
     def start(self, timeout_s: float = 5.0) -> None:
         """Start the server thread and wait until every configured server listens (raises on failure)."""
