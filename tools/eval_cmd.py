@@ -21,7 +21,7 @@ from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.perception import Perception
 from daemon.recording import Recording, RecordingError
-from tools.evaluation.ap import EvalFrame
+from tools.evaluation.ap import EvalFrame, ariou180, match_frame
 from tools.evaluation.report import build_report, evaluate, plot_pr_curves, pr_curves, write_report
 from tools.labels.rbox_set import read_rbox_set
 
@@ -42,8 +42,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def _figure(roi: np.ndarray, frame: EvalFrame, label: str) -> np.ndarray:
     """ROI ×2: ground truth (yellow), detections (green true / red false positive at ArIoU 0.5), scores."""
-    from tools.evaluation.ap import ariou180, match_frame
-
     m = match_frame(frame.det_boxes, frame.det_scores, frame.gt_boxes, frame.gt_difficult, ariou180, 0.5)
     img = draw_rboxes(roi, frame.gt_boxes, color=YELLOW, scale=2.0)
     det = scale_rboxes(frame.det_boxes, 2.0)
