@@ -125,11 +125,14 @@ def test_postprocess_recovers_boxes_from_ideal_outputs() -> None:
     logits = np.zeros((len(priors), 2), np.float32)
     logits[:, 0] = 5.0
     logits[pos, 1] = 10.0
-    det = postprocess(loc, logits, priors, VARIANCES, score_threshold=0.5, nms_iou=0.3)
+    det = postprocess(loc, logits, priors, VARIANCES, score_threshold=0.5, nms_iou=0.3, vote_iou=None)
     assert len(det) == 3
     order = np.argsort(det.boxes[:, 0])
     np.testing.assert_allclose(det.boxes[order], gt[np.argsort(gt[:, 0])], atol=1e-4)
     assert np.all(det.class_ids == 1) and np.all(det.scores > 0.99)
+    # voting also averages in the few priors whose angle offset saturates (±5° off): within a fraction of a degree
+    voted = postprocess(loc, logits, priors, VARIANCES, score_threshold=0.5, nms_iou=0.3)
+    np.testing.assert_allclose(voted.boxes[np.argsort(voted.boxes[:, 0])], gt[np.argsort(gt[:, 0])], atol=0.5)
 
 
 def test_runtime_never_imports_torch() -> None:

@@ -18,12 +18,13 @@ from daemon.geometry.iou import (
     ariou180_matrix,
     ariou360,
     ariou360_matrix,
+    iou_exceeds,
     polygon_area,
     rbox_intersection_area,
     rbox_iou,
     rbox_iou_matrix,
 )
-from daemon.geometry.nms import rotated_nms
+from daemon.geometry.nms import rotated_nms, vote_boxes
 from daemon.geometry.rbox import rbox_to_corners
 
 PEN = (70.0, 18.0)  # a pen in the 300 px ROI, length × width
@@ -376,6 +377,45 @@ def test_ariou_matrix_forms_match_paired() -> None:
     np.testing.assert_allclose(ariou360_matrix(a, b), ariou360(a[ii], b[jj]), atol=1e-12)
 
 
+# --- decisions without clipping: iou_exceeds ---------------------------------------------------------------------
+
+
+def test_turn_loss_bound_covers_the_true_loss_and_is_tight_for_small_turns() -> None:
+    rng = np.random.default_rng(5)
+    sides = np.sort(rng.uniform(1, 100, (2000, 2)), axis=1)[:, ::-1]
+    delta = np.where(rng.random(2000) < 0.3, rng.uniform(0, 90, 2000), rng.uniform(0, 8, 2000))
+    a = np.column_stack([np.zeros((2000, 2)), sides, np.zeros(2000)])
+    turned = a.copy()
+    turned[:, 4] = delta
+    true_loss = a[:, 2] * a[:, 3] - shapely_inter(a, turned)
+    bound = iou_module._turn_loss_bound(a[:, 2], a[:, 3], np.deg2rad(delta))
+    assert np.all(bound >= true_loss - 1e-9)
+    small = (delta < 8) & (true_loss > 1e-6)
+    assert np.median(bound[small] / true_loss[small]) < 1.05
+
+
+@pytest.mark.parametrize("threshold", [0.1, 0.3, 0.5, 0.6, 0.9])
+def test_iou_exceeds_decides_exactly_like_the_polygon_iou(threshold: float) -> None:
+    rng = np.random.default_rng(int(threshold * 10))
+    n = 4000  # detector-like clusters: jittered duplicates, crossing pens, far pairs, degenerate sizes
+    a = np.column_stack([rng.uniform(0, 300, (n, 2)), rng.uniform(40, 100, n), rng.uniform(8, 25, n),
+                         rng.uniform(0, 180, n)])
+    b = a + np.column_stack([rng.normal(0, 6, (n, 2)), rng.normal(0, 8, n), rng.normal(0, 3, n),
+                             np.where(rng.random(n) < 0.7, rng.normal(0, 6, n), rng.uniform(0, 180, n))])
+    b[:, 2:4] = np.abs(b[:, 2:4])
+    b[::97, 2:4] = 0.0
+    got = iou_exceeds(a, b, threshold)
+    assert got.dtype == bool and got.shape == (n,)
+    assert np.array_equal(got, rbox_iou(a, b) > threshold)
+    assert np.array_equal(iou_exceeds(a[0], b, threshold), rbox_iou(a[0], b) > threshold)  # broadcasting
+
+
+def test_iou_exceeds_on_boxes_equal_up_to_a_half_turn() -> None:
+    box = np.array([150.0, 150.0, *PEN, 10.0])
+    turns = box + np.array([[0, 0, 0, 0, 0], [0, 0, 0, 0, 180], [0, 0, 0, 0, 90]])
+    assert iou_exceeds(box, turns, 0.5).tolist() == [True, True, False]
+
+
 # --- rotated NMS ------------------------------------------------------------------------------------------------
 
 
@@ -448,3 +488,23 @@ def test_nms_matches_the_greedy_definition_on_random_scenes() -> None:
         assert kept.tolist() == reference_nms(boxes, scores, threshold, classes)
         assert np.all(np.diff(scores[kept]) <= 0)
         assert len(set(kept.tolist())) == len(kept)
+
+
+# --- box voting -------------------------------------------------------------------------------------------------
+
+
+def test_voting_averages_the_duplicates_by_score_and_leaves_neighbours_alone() -> None:
+    boxes = np.array([[100, 100, 70, 18, 30], [102, 100, 74, 18, 32], [200, 200, 70, 18, 90],
+                      [100, 118, 70, 18, 30]], float)  # the last one: a parallel neighbour, IoU 0 with the first
+    scores = np.array([0.9, 0.3, 0.8, 0.7])
+    voted = vote_boxes(boxes, scores, [0, 2, 3], 0.6)
+    np.testing.assert_allclose(voted[0], [100.5, 100, 71, 18, 30.5], atol=1e-3)  # circular mean of 30°, 32°
+    np.testing.assert_allclose(voted[1:], boxes[2:])
+
+
+def test_voting_averages_angles_across_the_wrap_and_respects_classes() -> None:
+    boxes = np.array([[100, 100, 70, 18, 179], [100, 100, 70, 18, 1], [100, 100, 70, 18, 3]], float)
+    voted = vote_boxes(boxes, [0.5, 0.5, 0.9], [0, 2], 0.6, class_ids=[1, 1, 2])
+    assert voted[0, 4] == pytest.approx(0.0, abs=1e-9) or voted[0, 4] == pytest.approx(180.0, abs=1e-9)
+    np.testing.assert_allclose(voted[1], boxes[2])
+    assert vote_boxes(boxes, [0.5, 0.5, 0.9], [], 0.6).shape == (0, 5)

@@ -10,6 +10,8 @@ import argparse
 import shlex
 import sys
 
+from tools.train.data import MIN_VISIBLE
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", required=True, help="recordings or .rbox image sets to train on")
@@ -24,6 +26,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--angle-step", type=float, default=20.0, help="prior angle step in degrees")
     parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this budget")
+    parser.add_argument("--min-visible", type=float, default=MIN_VISIBLE,
+                        help=f"train objects at least this visible as positives, ignore the rest ({MIN_VISIBLE})")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
 
 
@@ -37,6 +41,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
                       priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
+                      min_visible=args.min_visible,
                       command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:
         train(cfg, resume=args.resume)

@@ -154,8 +154,8 @@ def _interval_overlap(distance: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     return np.clip(np.minimum((a + b) / 2.0 - distance, np.minimum(a, b)), 0.0, None)
 
 
-def turned_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of boxes ``a`` (``cx, cy, length, width``, any angle) laid along ``b``'s axis with ``b``; broadcasts.
+def _turned_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection area of boxes ``a`` (``cx, cy, length, width``, any angle) laid along ``b``'s axis with ``b``.
 
     In b's frame (long axis ``u = (cos θ, −sin θ)``, short axis ``v = (sin θ, cos θ)`` in pixels) both
     rectangles are axis-aligned, so the intersection is the product of the interval overlaps along u and v.
@@ -163,9 +163,59 @@ def turned_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     t = np.deg2rad(b[..., 4])
     cos, sin = np.cos(t), np.sin(t)
     dx, dy = a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]
-    inter = (_interval_overlap(np.abs(dx * cos - dy * sin), a[..., 2], b[..., 2])
-             * _interval_overlap(np.abs(dx * sin + dy * cos), a[..., 3], b[..., 3]))
-    return _iou(inter, a[..., 2] * a[..., 3], b[..., 2] * b[..., 3])
+    return (_interval_overlap(np.abs(dx * cos - dy * sin), a[..., 2], b[..., 2])
+            * _interval_overlap(np.abs(dx * sin + dy * cos), a[..., 3], b[..., 3]))
+
+
+def turned_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes ``a`` laid along ``b``'s axis with ``b`` (closed form, see ``_turned_intersection``); broadcasts."""
+    return _iou(_turned_intersection(a, b), a[..., 2] * a[..., 3], b[..., 2] * b[..., 3])
+
+
+def _turn_loss_bound(length: np.ndarray, width: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Upper bound on area(A − Â) for a rectangle A turned about its centre by ``delta`` rad (0 ≤ δ ≤ π/2).
+
+    A point of A lies outside Â iff it breaks one of Â's four half-planes; in A's frame the part of A beyond
+    one long edge of Â has, at abscissa x, a height of at most max(0, w/2·(1 − 1/cos δ) − x·tan δ), and the
+    opposite edge is its mirror image; likewise for the short edges with l and w swapped. Integrating those
+    heights (closed form) and adding the four parts (a union bound) gives ≈ (l² + w²)·δ/4 for small δ — the true
+    loss to first order — capped by the box's own area.
+    """
+    c = np.maximum(np.cos(delta), 1e-12)
+    t = np.sin(delta) / c
+
+    def beyond_edge(half_height: np.ndarray, half_span: np.ndarray) -> np.ndarray:
+        # ∫ over x in [−half_span, half_span] of max(0, α − t·x), α = half_height·(1 − 1/cos δ) ≤ 0
+        alpha = half_height * (1.0 - 1.0 / c)
+        x_end = np.clip(np.divide(alpha, t, out=np.full_like(alpha, -np.inf), where=t > 0), -half_span, half_span)
+        return alpha * (x_end + half_span) - 0.5 * t * (x_end ** 2 - half_span ** 2)
+
+    bound = 2.0 * beyond_edge(0.5 * width, 0.5 * length) + 2.0 * beyond_edge(0.5 * length, 0.5 * width)
+    return np.minimum(bound, length * width)
+
+
+def iou_exceeds(a: ArrayLike, b: ArrayLike, threshold: float) -> np.ndarray:
+    """``rbox_iou(a, b) > threshold`` for paired boxes (broadcast like NumPy), clipping only the undecided pairs.
+
+    A box A and its copy Â turned about its centre by δ (the angle difference to the other box, mod 180°) onto
+    the other's axis have equal areas, so |∩(A, B) − ∩(Â, B)| ≤ area(A − Â) (``_turn_loss_bound``). The
+    closed-form ∩(Â, B) ± that bound decides most pairs of near-duplicates (NMS, box voting) without clipping;
+    crossing pairs are decided by the area of the parallelogram where their long strips cross.
+    """
+    a, b, shape = _paired(a, b)
+    area_a, area_b = a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]
+    delta = np.deg2rad(np.abs((a[:, 4] - b[:, 4] + 90.0) % 180.0 - 90.0))
+    slack = _turn_loss_bound(a[:, 2], a[:, 3], delta) + 1e-9 * (area_a + area_b)
+    turned, cap = _turned_intersection(a, b), np.minimum(area_a, area_b)
+    # crossing boxes meet inside the parallelogram where their long strips cross: w_a·w_b / sin δ
+    crossing = np.divide(a[:, 3] * b[:, 3], np.sin(delta), out=np.full_like(delta, np.inf), where=delta > 1e-6)
+    surely = _iou(np.clip(turned - slack, 0.0, cap), area_a, area_b) > threshold
+    maybe = _iou(np.clip(np.minimum(turned + slack, crossing * (1 + 1e-9)), 0.0, cap), area_a, area_b) > threshold
+    out = surely.copy()
+    undecided = np.flatnonzero(maybe & ~surely)
+    if len(undecided):
+        out[undecided] = _paired_iou(a[undecided], b[undecided]) > threshold
+    return out.reshape(shape)
 
 
 def rbox_intersection_area(a: ArrayLike, b: ArrayLike) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from daemon.geometry.iou import may_overlap, rbox_iou
+from daemon.geometry.iou import iou_exceeds, may_overlap
 from daemon.geometry.rbox import _as_boxes
 
 
@@ -15,8 +15,8 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
 
     Boxes are visited in descending score (equal scores: lower index first); each kept box suppresses the
     remaining ones of its class (all boxes are one class when ``class_ids`` is None) whose polygon IoU with it
-    exceeds ``iou_threshold``: one vectorised IoU call per kept box, against only the surviving candidates whose
-    circumscribed circles meet its own, so clusters of duplicates vanish after a single call.
+    exceeds ``iou_threshold``: one vectorised ``iou_exceeds`` call per kept box, against only the surviving
+    candidates whose circumscribed circles meet its own, so clusters of duplicates vanish after a single call.
     ``max_output`` caps the number kept over all classes (the highest scores win).
     """
     b = _as_boxes(boxes)
@@ -42,5 +42,29 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
         rest = np.flatnonzero(alive[i + 1:]) + i + 1
         near = rest[(cls[rest] == cls[i]) & may_overlap(b[i], b[rest])]
         if len(near):
-            alive[near[rbox_iou(b[i], b[near]) > iou_threshold]] = False
+            alive[near[iou_exceeds(b[i], b[near], iou_threshold)]] = False
     return order[np.asarray(kept, dtype=np.int64)].astype(np.int64)
+
+
+def vote_boxes(boxes: ArrayLike, scores: ArrayLike, keep: ArrayLike, iou_threshold: float, *,
+               class_ids: ArrayLike | None = None) -> np.ndarray:
+    """The kept boxes ``(K, 5)``, each replaced by the score-weighted mean of the candidates overlapping it.
+
+    Box voting (Gidaris & Komodakis, 2015): the neighbouring priors that fire on one object regress it with
+    independent errors, so their mean locates it better than the single best box. A kept box averages the
+    candidates of its class whose IoU with it exceeds ``iou_threshold`` (itself included); angles are averaged
+    as doubled angles, so 179° and 1° give 0°.
+    """
+    b = _as_boxes(boxes)
+    s = np.asarray(scores, dtype=np.float64)
+    cls = np.zeros(len(b), dtype=np.int64) if class_ids is None else np.asarray(class_ids)
+    k = np.asarray(keep, dtype=np.int64)
+    rows, cols = np.nonzero((cls[k, None] == cls[None]) & may_overlap(b[k, None], b[None]))
+    hit = iou_exceeds(b[k[rows]], b[cols], iou_threshold) | (cols == k[rows])  # one call for all kept boxes
+    rows, cols = rows[hit], cols[hit]
+    weight = np.zeros((len(k), len(b)))
+    weight[rows, cols] = s[cols]
+    weight /= weight.sum(axis=1, keepdims=True)
+    doubled = np.deg2rad(2.0 * b[:, 4])
+    angle = np.degrees(np.arctan2(weight @ np.sin(doubled), weight @ np.cos(doubled))) / 2.0 % 180.0
+    return np.column_stack([weight @ b[:, :4], angle])

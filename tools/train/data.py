@@ -27,13 +27,15 @@ from tools.labels.rbox_set import read_rbox_set
 
 @dataclass
 class RoiSample:
-    """One ROI image (BGR uint8, S×S) with its boxes, 1-based class ids and difficult flags."""
+    """One ROI image (BGR uint8, S×S) with its boxes, 1-based class ids, difficult flags and visible fractions."""
 
     image: np.ndarray
     boxes: np.ndarray
     classes: np.ndarray
     difficult: np.ndarray
     source: str
+    visible: np.ndarray
+    """Share of each object's silhouette in view (1 where the labels do not say, as in ``.rbox`` sets)."""
 
 
 def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSample]:
@@ -55,7 +57,8 @@ def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSam
         boxes = np.array([o.rbox for o in frame.objects], dtype=np.float64).reshape(-1, 5) * scale
         out.append(RoiSample(warp_roi(frame.color, view.H, size), boxes,
                              np.array([class_names.index(o.class_name) + 1 for o in frame.objects], np.int64),
-                             np.array([o.difficult for o in frame.objects], bool), f"{path}#{i}"))
+                             np.array([o.difficult for o in frame.objects], bool), f"{path}#{i}",
+                             np.array([o.visible_fraction for o in frame.objects], np.float64)))
     return out
 
 
@@ -79,7 +82,8 @@ def load_rbox_images(path: Path, size: int, class_names: list[str]) -> list[RoiS
             if name not in class_names:
                 class_names.append(name)
             ids.append(class_names.index(name) + 1)
-        out.append(RoiSample(img, boxes, np.array(ids, np.int64), np.zeros(len(boxes), bool), str(item.image)))
+        out.append(RoiSample(img, boxes, np.array(ids, np.int64), np.zeros(len(boxes), bool), str(item.image),
+                             np.ones(len(boxes))))
     return out
 
 
@@ -172,14 +176,19 @@ def augment(rng: np.random.Generator, sample: RoiSample) -> tuple[np.ndarray, np
     return photometric(rng, np.ascontiguousarray(img)), boxes
 
 
-def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, difficult: np.ndarray,
+MIN_VISIBLE = 0.3
+"""Objects at least this visible are trained as positives, though the evaluation calls those below 0.5
+difficult: a network never told where a half-hidden pen lies puts boxes between it and the pen on top of it."""
+
+
+def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, ignore: np.ndarray,
             variances: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """Per-prior labels (class id, 0 background, −1 ignore) and encoded box offsets for one image."""
     labels = np.zeros(len(priors), np.int64)
     loc = np.zeros((len(priors), 5), np.float32)
     if len(boxes) == 0:
         return labels, loc
-    matched, _ = match_priors(priors, boxes, ignore=difficult)
+    matched, _ = match_priors(priors, boxes, ignore=ignore)
     pos = matched >= 0
     labels[pos] = classes[matched[pos]]
     labels[matched == -2] = -1
@@ -193,9 +202,12 @@ def to_tensor_layout(images: list[np.ndarray]) -> np.ndarray:
 
 
 def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[float], batch_size: int,
-            rng: np.random.Generator, *, train: bool = True, prefetch: int = 3
+            rng: np.random.Generator, *, train: bool = True, prefetch: int = 3, min_visible: float = MIN_VISIBLE
             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(images, labels, loc targets) batches, prepared in a background thread while the network trains."""
+    """(images, labels, loc targets) batches, prepared in a background thread while the network trains.
+
+    Objects less visible than ``min_visible`` are ignored (neither positive nor background).
+    """
     order = rng.permutation(len(samples)) if train else np.arange(len(samples))
     chunks = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
     seeds = rng.integers(2**31, size=len(chunks))
@@ -208,7 +220,7 @@ def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[fl
             for i in chunk:
                 s = samples[i]
                 img, boxes = augment(r, s) if train else (s.image, s.boxes)
-                lab, loc = targets(priors, boxes, s.classes, s.difficult, variances)
+                lab, loc = targets(priors, boxes, s.classes, s.visible < min_visible, variances)
                 imgs.append(img)
                 labs.append(lab)
                 locs.append(loc)

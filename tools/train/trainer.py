@@ -22,7 +22,7 @@ from daemon.detect.postprocess import postprocess
 from daemon.detect.priors import PriorConfig, make_priors
 from tools.evaluation.ap import EvalFrame, average_precision
 from tools.plots import line_plot
-from tools.train.data import RoiSample, batches, load_datasets, to_tensor_layout
+from tools.train.data import MIN_VISIBLE, RoiSample, batches, load_datasets, to_tensor_layout
 from tools.train.loss import multibox_loss
 from tools.train.network import DRBoxNet, count_macs
 
@@ -46,6 +46,8 @@ class TrainConfig:
     threads: int = 2
     max_minutes: float | None = None
     """Stop after the epoch during which this much time has passed (the schedule still decays to the end)."""
+    min_visible: float = MIN_VISIBLE
+    """Objects less visible than this are ignored in training (neither positive nor background)."""
     command: str = ""
 
 
@@ -74,7 +76,7 @@ def split(samples: list[RoiSample], fraction: float, rng: np.random.Generator) -
 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
-                  score_threshold: float = 0.05) -> tuple[float, float, float, float]:
+                  score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE) -> tuple[float, float, float, float]:
     """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
     model.eval()
     frames: list[EvalFrame] = []
@@ -82,7 +84,7 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
     n = 0
     with torch.no_grad():
         for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
-                                          train=False):
+                                          train=False, min_visible=min_visible):
             loc_p, conf_p = model(torch.from_numpy(imgs))
             c, loc_l = multibox_loss(loc_p, conf_p, torch.from_numpy(locs), torch.from_numpy(labels))
             conf_sum += float(c) * len(imgs)
@@ -157,7 +159,8 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
         t0 = time.monotonic()
         sums = np.zeros(2)
         seen = 0
-        bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng), total=steps_per_epoch,
+        bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng, min_visible=cfg.min_visible),
+                   total=steps_per_epoch,
                    desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
         for imgs, labels, locs in bar:
             loc_p, conf_p = model(torch.from_numpy(imgs))
