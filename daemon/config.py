@@ -16,6 +16,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 from daemon.board import Board
 from daemon.picking import PickRules
+from daemon.pose import PART_THICKNESS_MM
 from daemon.publish.config import ModbusConfig
 
 T = TypeVar("T")
@@ -111,6 +112,9 @@ class PoseConfig:
     part_top_height_mm: float = 20.0
     """Height of a part's top above the table when it lies on the bin floor: used, flagged low-confidence,
     where the depth over a part is missing."""
+    part_thickness_mm: float = PART_THICKNESS_MM
+    """The part's own height when lying (a pen: its diameter); its detected box centre is the image of its
+    middle, half this below the top."""
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from daemon.detect.postprocess import Detections
 from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
-from daemon.pose import Pose, camera_height_mm, metric_pose, outlines_px, paper_pose
+from daemon.pose import PART_THICKNESS_MM, Pose, camera_height_mm, metric_poses, outlines_px, paper_pose
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
@@ -50,7 +50,8 @@ class Perception:
     """Turns an RGB-D frame into detections with poses."""
 
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
-                 fallback_height_mm: float = 20.0, dist: np.ndarray | None = None,
+                 fallback_height_mm: float = 20.0, part_thickness_mm: float = PART_THICKNESS_MM,
+                 dist: np.ndarray | None = None,
                  baseline: MarkerBaseline | None = None, drift_px: float = 3.0) -> None:
         self.board = board
         self.detector = detector
@@ -58,6 +59,7 @@ class Perception:
         self.markers = MarkerDetector(board)
         self.pose_method = pose_method
         self.fallback_height_mm = fallback_height_mm
+        self.part_thickness_mm = part_thickness_mm
         self.dist = dist
         self.baseline = baseline
         self.drift_px = drift_px
@@ -100,6 +102,5 @@ class Perception:
         if self.pose_method == "paper":
             h_c = camera_height_mm(view.pose)
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
-        quads = outlines_px(H_inv, det.boxes)
-        return [metric_pose(b, H_inv, depth, K, view.pose, exclude_px=quads[:k] + quads[k + 1:],
-                            fallback_height_mm=self.fallback_height_mm) for k, b in enumerate(det.boxes)]
+        return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
+                            part_thickness_mm=self.part_thickness_mm)

@@ -21,8 +21,8 @@ INNER_WIDTH = 0.5
 INNER_LENGTH = 0.8
 """Share of the box's width and length whose depth is used (the rim of a box sees the floor behind it)."""
 MIN_DEPTH_PIXELS = 12
-EXCLUSIVE_SHARE = 0.3
-"""Pixels shared with other detections are left out only if this share of the object's valid depth remains."""
+PART_THICKNESS_MM = 15.0
+"""Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
 
 
 @dataclass(frozen=True)
@@ -53,41 +53,66 @@ def outlines_px(H_inv: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
     return list(roi_to_image(H_inv, corners.reshape(-1, 2)).reshape(-1, 4, 2))
 
 
-def _quad_mask(shape: tuple[int, int], quads_px: list[np.ndarray], box: tuple[int, int, int, int]) -> np.ndarray:
-    """Mask over ``box`` = (x0, y0, x1, y1) of the union of pixel quadrilaterals."""
+def _quad_mask(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """Mask over ``box`` = (x0, y0, x1, y1) of a pixel quadrilateral (sub-pixel corners)."""
     x0, y0, x1, y1 = box
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    for q in quads_px:
-        cv2.fillConvexPoly(mask, np.rint((q - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
+    cv2.fillConvexPoly(mask, np.rint((quad_px - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
     return mask > 0
 
 
-def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: list[np.ndarray]
-                        ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Pixels (N, 2) and valid depths (N,) inside ``quad_px`` and outside every ``exclude_px`` quad.
+@dataclass(frozen=True)
+class DepthPatch:
+    """The depth over one object's quad: its valid pixels and, per other quad, which of them it covers."""
 
-    Also returns the share of valid depth over the object's own pixels. Pixels shared with another detected
-    object are left out: whichever of the two lies on top, they would mix two surfaces.
-    """
+    px: np.ndarray
+    """Pixels (N, 2) with valid depth."""
+    depth_mm: np.ndarray
+    """Their depths (N,)."""
+    covered: np.ndarray
+    """(M, P) bool: other quad m covers the object's pixel p (all P pixels of the quad, valid or not)."""
+    valid: np.ndarray
+    """(P,) bool: pixel p has depth (the N above, in order)."""
+
+    def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, np.ndarray, float]:
+        """Pixels, depths and valid share outside the ``exclude``-th other quads, if that leaves enough depth.
+
+        A pen buried in a pile, covered everywhere but a few pixels, keeps its whole quad instead.
+        """
+        region = np.ones(len(self.valid), bool)
+        if len(exclude):
+            exclusive = ~self.covered[list(exclude)].any(axis=0)
+            if np.count_nonzero(exclusive & self.valid) >= MIN_DEPTH_PIXELS:
+                region = exclusive
+        share = float(np.count_nonzero(region & self.valid)) / max(1, int(np.count_nonzero(region)))
+        keep = region[self.valid]
+        return self.px[keep], self.depth_mm[keep], share
+
+
+def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray]) -> DepthPatch:
+    """The depth pixels inside ``quad_px`` and their coverage by each of ``others_px`` (image quads)."""
     h, w = depth_mm.shape
     x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
     if x0 >= x1 or y0 >= y1:
-        return np.zeros((0, 2)), np.zeros(0), 0.0
+        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), np.zeros(0, bool))
     box = (int(x0), int(y0), int(x1), int(y1))
-    values = depth_mm[y0:y1, x0:x1]
-    own = _quad_mask(depth_mm.shape, [quad_px], box)
-    region = own
-    if exclude_px:
-        exclusive = own & ~_quad_mask(depth_mm.shape, exclude_px, box)
-        # only when enough of the object's own depth is left: a pen buried in a pile keeps its whole box
-        enough = max(MIN_DEPTH_PIXELS, EXCLUSIVE_SHARE * np.count_nonzero(own & (values > 0)))
-        if np.count_nonzero(exclusive & (values > 0)) >= enough:
-            region = exclusive
-    valid = region & (values > 0)
-    share = float(np.count_nonzero(valid)) / max(1, int(np.count_nonzero(region)))
-    ys, xs = np.nonzero(valid)
-    return np.column_stack([xs + x0, ys + y0]).astype(np.float64), values[valid].astype(np.float64), share
+    ys, xs = np.nonzero(_quad_mask(quad_px, box))
+    values = depth_mm[y0:y1, x0:x1][ys, xs]
+    covered = np.zeros((len(others_px), len(ys)), bool)
+    for m, q in enumerate(others_px):
+        if q[:, 0].max() >= x0 and q[:, 0].min() < x1 and q[:, 1].max() >= y0 and q[:, 1].min() < y1:
+            covered[m] = _quad_mask(q, box)[ys, xs]
+    valid = values > 0
+    px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
+    return DepthPatch(px, values[valid].astype(np.float64), covered, valid)
+
+
+def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: list[np.ndarray]
+                        ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Pixels (N, 2) and valid depths (N,) inside ``quad_px`` and outside every ``exclude_px`` quad (when enough
+    depth is left), and the share of valid depth over the pixels used."""
+    return depth_patch(depth_mm, quad_px, exclude_px).select(range(len(exclude_px)))
 
 
 def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> float:
@@ -120,19 +145,38 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0]))) % 180.0
 
 
+def _inner_quad_px(rbox: np.ndarray, H_inv: np.ndarray) -> np.ndarray:
+    """The image quad of the box's inner part, whose depth is used."""
+    inner = np.asarray(rbox, dtype=np.float64).copy()
+    inner[2] *= INNER_LENGTH
+    inner[3] *= INNER_WIDTH
+    return roi_to_image(H_inv, rbox_to_corners(inner))
+
+
+def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardPose) -> np.ndarray:
+    """Depth pixels back-projected into the board frame (N, 3), z into the table."""
+    return (z[:, None] * (_homogeneous(px) @ K_inv.T) - pose.t) @ pose.R
+
+
 def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose,
-                *, exclude_px: Sequence[np.ndarray] = (), fallback_height_mm: float,
+                *, exclude_px: Sequence[np.ndarray] = (), fallback_height_mm: float, part_thickness_mm: float = 0.0,
                 min_valid_share: float = 0.2) -> Pose:
     """Pose from robust depth + back-projection; falls back to a known top height when depth is missing.
 
-    ``exclude_px`` are the frame's other detections as image quads (:func:`outlines_px`): their pixels are
-    kept out of this one's depth.
+    ``exclude_px`` are image quads (:func:`outlines_px`) of objects lying on this one: their pixels are kept
+    out of its depth. The box centre is the image of the part's middle, ``part_thickness_mm / 2`` below its
+    top, so its ray is met at that height: a part seen obliquely gets no parallax error from its own thickness.
     """
     rbox = np.asarray(rbox, dtype=np.float64)
-    inner = rbox.copy()
-    inner[2] *= INNER_LENGTH
-    inner[3] *= INNER_WIDTH
-    px, z, share = object_depth_pixels(depth_mm, roi_to_image(H_inv, rbox_to_corners(inner)), list(exclude_px))
+    px, z, share = object_depth_pixels(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
+    return _pose_from_depth(rbox, H_inv, K, pose, px, z, share, fallback_height_mm=fallback_height_mm,
+                            part_thickness_mm=part_thickness_mm, min_valid_share=min_valid_share)
+
+
+def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K: np.ndarray, pose: BoardPose, px: np.ndarray,
+                     z: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
+                     min_valid_share: float = 0.2) -> Pose:
+    """``metric_pose`` from the object's selected depth pixels."""
     K_inv = np.linalg.inv(K)
     origin, centre_dir = _ray_to_board(pose, K_inv, roi_to_image(H_inv, rbox[None, :2]))
     # the long axis: two points on it, back-projected onto the board plane first to get its direction
@@ -143,14 +187,43 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     if low:
         h = fallback_height_mm
     else:
-        points = (z[:, None] * (_homogeneous(px) @ K_inv.T) - pose.t) @ pose.R  # board frame
+        points = _board_points(px, z, K_inv, pose)
         guess = _on_height(origin, centre_dir, float(np.median(-points[:, 2])))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
         axis = (ends[1] - ends[0])[:2] / max(np.linalg.norm((ends[1] - ends[0])[:2]), 1e-9)
         h = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
-    top = _on_height(origin, centre_dir, h)[0]
-    ends = _on_height(origin, end_dirs, h)
-    return Pose((float(top[0]), float(top[1]), float(h)), _yaw_deg(ends[0], ends[1]), share, low)
+    middle = _on_height(origin, centre_dir, h - part_thickness_mm / 2)[0]
+    ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
+    return Pose((float(middle[0]), float(middle[1]), float(h)), _yaw_deg(ends[0], ends[1]), share, low)
+
+
+def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
+                 fallback_height_mm: float, part_thickness_mm: float) -> list[Pose]:
+    """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
+
+    Where two boxes overlap, the depth belongs to the upper object. Which one that is follows from each box's
+    rough height, the median over the pixels no other box covers: a box more than half a part thickness
+    higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there), so a pen in
+    a pile keeps its own surface and never takes the height of the pen across it.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    quads = outlines_px(H_inv, boxes)
+    K_inv = np.linalg.inv(K)
+    patches = [depth_patch(depth_mm, _inner_quad_px(b, H_inv), quads[:k] + quads[k + 1:]) for k, b in enumerate(boxes)]
+    rough = []
+    for p in patches:
+        px, z, _ = p.select(range(len(boxes) - 1))
+        rough.append(float(np.median(-_board_points(px, z, K_inv, pose)[:, 2])) if len(z) >= MIN_DEPTH_PIXELS
+                     else None)
+    poses = []
+    for k, (b, p) in enumerate(zip(boxes, patches, strict=True)):
+        others = [j for j in range(len(boxes)) if j != k]
+        above = [m for m, j in enumerate(others) if rough[j] is not None
+                 and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
+        px, z, share = p.select(above)
+        poses.append(_pose_from_depth(b, H_inv, K, pose, px, z, share, fallback_height_mm=fallback_height_mm,
+                                      part_thickness_mm=part_thickness_mm))
+    return poses
 
 
 def paper_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, mm_per_px: float,

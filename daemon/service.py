@@ -129,7 +129,8 @@ class Service:
     def _perception(self) -> Perception:
         baseline = self.calibration.baseline if self.calibration else None
         return Perception(self.config.board, self.detector, pose_method=self.config.pose.method,
-                          fallback_height_mm=self.config.pose.part_top_height_mm, baseline=baseline,
+                          fallback_height_mm=self.config.pose.part_top_height_mm,
+                          part_thickness_mm=self.config.pose.part_thickness_mm, baseline=baseline,
                           drift_px=self.config.calibration.drift_px)
 
     def _load_calibration(self) -> Calibration | None:

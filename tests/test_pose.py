@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
-from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, outlines_px, paper_pose
+from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, metric_poses, outlines_px, paper_pose
 from daemon.recording import Recording
 from tools.synth.generate import generate
 
@@ -44,6 +45,34 @@ def test_metric_pose_of_a_flat_object_is_exact() -> None:
     assert p.position_mm == pytest.approx((*_seen_at((150 * 550 / 300, 120 * 550 / 300), 20.0), 20.0), abs=0.6)
     assert p.yaw_deg == pytest.approx(150.0, abs=0.2)  # CCW on screen 30° = board yaw −30° (y points down)
     assert p.valid_depth_share == 1.0 and not p.low_confidence
+
+
+def test_pen_across_another_keeps_each_its_own_height() -> None:
+    """A pen lying along another: the lower one (20 mm), mostly covered by the upper (35 mm), keeps its height."""
+    pose = _straight_down()
+    H = _roi_homography(pose)
+    H_inv = np.linalg.inv(H)
+    boxes = np.array([[150.0, 150.0, 70.0, 18.0, 0.0], [165.0, 151.0, 70.0, 22.0, 6.0]])  # lower, upper
+    depth = _flat_depth(pose, 0.0)
+    for b, h in zip(boxes, (20.0, 35.0), strict=True):  # paint the lower pen first, the upper one over it
+        mask = np.zeros(depth.shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, b[None])[0]).astype(np.int32), 1)
+        depth[mask > 0] = pose.t[2] - h
+    lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
+    assert lower.position_mm[2] == pytest.approx(20.0, abs=0.6)
+    assert upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
+    # without knowing which one lies on top, the shared pixels would be the upper pen's: its height
+    assert metric_pose(boxes[0], H_inv, depth, K, pose, fallback_height_mm=0.0).position_mm[2] > 25.0
+
+
+def test_box_centre_is_the_middle_of_a_thick_part_seen_obliquely() -> None:
+    """The ray through the box centre meets the part's middle, half its thickness below the pick point."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    rbox = np.array([60.0, 60.0, 70.0, 18.0, 0.0])  # far off-centre: an oblique view
+    depth = _flat_depth(pose, 30.0)
+    p = metric_pose(rbox, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=20.0)
+    assert p.position_mm == pytest.approx((*_seen_at((60 * 550 / 300, 60 * 550 / 300), 20.0), 30.0), abs=0.6)
 
 
 def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
@@ -89,12 +118,11 @@ def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path)
         view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
         H, board_pose = view.H, view.pose
         boxes = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
-        for k, o in enumerate(f.objects):
+        poses = metric_poses(boxes, np.linalg.inv(H), f.depth, f.K, board_pose, fallback_height_mm=20.0,
+                             part_thickness_mm=15.0)
+        for o, p in zip(f.objects, poses, strict=True):
             if o.difficult:
                 continue
-            p = metric_pose(boxes[k], np.linalg.inv(H), f.depth, f.K, board_pose,
-                            exclude_px=outlines_px(np.linalg.inv(H), np.delete(boxes, k, axis=0)),
-                            fallback_height_mm=20.0)
             e = np.subtract(p.position_mm, o.position_mm)
             errors.append(np.linalg.norm(e))
             h_errors.append(abs(e[2]))
