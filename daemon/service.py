@@ -24,7 +24,7 @@ import numpy as np
 
 from daemon import __version__
 from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rboxes
-from daemon.calibration import Calibration, CalibrationError, load_calibration
+from daemon.calibration import Calibration, CalibrationError, RobotTransform, load_calibration
 from daemon.camera import make_camera
 from daemon.config import Config
 from daemon.detect.detector import Detector
@@ -105,7 +105,8 @@ class Service:
         self.status_server = (StatusServer(_StatusView(self), config.status.bind, config.status.port)
                               if config.status.enabled else None)
         self._commands: queue.SimpleQueue[Action] = queue.SimpleQueue()
-        self.modbus = ModbusPublisher(config.modbus, self._commands.put) if config.modbus.enabled else None
+        self.modbus = (ModbusPublisher(config.modbus, self._commands.put, self._robot_transform())
+                       if config.modbus.enabled else None)
         self.rtde = self._rtde()
         self._stop = threading.Event()
         self._trigger_time: float | None = None
@@ -133,6 +134,9 @@ class Service:
                           part_thickness_mm=self.config.pose.part_thickness_mm, baseline=baseline,
                           drift_px=self.config.calibration.drift_px)
 
+    def _robot_transform(self) -> RobotTransform | None:
+        return self.calibration.robot if self.calibration is not None else None
+
     def _load_calibration(self) -> Calibration | None:
         path = self.config.calibration.path
         return load_calibration(path) if path is not None else None
@@ -143,6 +147,8 @@ class Service:
         try:
             self.calibration = self._load_calibration()
             self.perception = self._perception()
+            if self.modbus is not None:
+                self.modbus.set_robot(self._robot_transform())
             log.info("calibration reloaded from %s", self.config.calibration.path)
         except ValueError as e:
             log.error("calibration reload failed, keeping the previous one: %s", e)
@@ -278,6 +284,8 @@ class Service:
         message = f"{len(targets)} of {len(det)} objects pickable"
         if result.view.predicted:
             message += f"; markers {list(result.view.predicted)} hidden, taken from the board pose"
+        if state is State.READY and self.rtde is not None and not self.rtde.connected:
+            state, message = State.ROBOT_DISCONNECTED, f"robot {self.config.rtde.host} not connected; {message}"
         return state, message, targets, sel.rejected
 
     def fps(self) -> float | None:

@@ -22,7 +22,7 @@ class State(enum.IntEnum):
     CAMERA_FAULT = 6
     """The camera is disconnected or failing; reconnecting with backoff."""
     ROBOT_DISCONNECTED = 7
-    """The robot interface lost its controller (targets still computed)."""
+    """The RTDE robot is not connected: targets are computed (status page) but not handed out."""
     STOPPING = 8
 
     @property

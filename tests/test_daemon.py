@@ -24,7 +24,7 @@ from conftest import PROJECT_ROOT
 from pymodbus.client import ModbusTcpClient
 from test_status_http import run_chromium
 
-from daemon.calibration import Calibration, MarkerBaseline, save_calibration
+from daemon.calibration import Calibration, MarkerBaseline, RobotTransform, save_calibration
 from daemon.camera.replay import ReplayCamera, ReplayFaults
 from daemon.config import load_config
 from daemon.geometry.rbox import rbox_to_corners
@@ -157,9 +157,9 @@ def test_daemon_publishes_targets_and_stops_on_sigterm(daemon_run: dict) -> None
     assert sum(err <= 5.0 for err, _ in daemon_run["pairs"]) >= 2  # most targets are real pens, where they are
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 acceptance not met yet: in this pile the shipped model adds a "
-                                       "ghost pen (score 0.64) and one box angle is 2.9° off")
 def test_daemon_targets_match_the_ground_truth_within_5_mm_and_2_degrees(daemon_run: dict) -> None:
+    """Every published target is a real pen of the recording, placed within 5 mm and 2° (nearest ground truth)."""
+    assert len(daemon_run["pairs"]) >= 2
     assert all(err <= 5.0 and yaw <= 2.0 for err, yaw in daemon_run["pairs"]), daemon_run["pairs"]
 
 
@@ -317,6 +317,29 @@ def test_on_demand_mode_detects_once_per_trigger_on_a_later_frame(scene: Path, t
     finally:
         service.stop()
         runner.join(5)
+
+
+def test_an_absent_robot_is_reported_and_no_target_is_handed_out(scene: Path, tmp_path: Path) -> None:
+    """RTDE on but no controller: state ROBOT_DISCONNECTED on the status page and the Modbus state register,
+    targets computed but not offered; the robot-frame registers say the cell is calibrated."""
+    cal = save_calibration(Calibration(robot=RobotTransform(R=((1, 0, 0), (0, -1, 0), (0, 0, -1)), t=(0, 0, 0))),
+                           tmp_path / "calibration.json")
+    port, modbus_port = free_port(), free_port()
+    proc = start(write_config(tmp_path, scene, port, f'[calibration]\npath = "{cal}"\n'
+                              '[rtde]\nenabled = true\nhost = "127.0.0.9"\ntimeout_s = 0.5\nrestart_s = 0.5\n'
+                              f"[modbus]\nenabled = true\nport = {modbus_port}\n"))
+    try:
+        status = wait_for(port, "robot_disconnected")
+        assert "robot 127.0.0.9 not connected" in status["message"]
+        assert len(get_json(port, "/api/targets")) > 0  # type: ignore[arg-type]
+        client = ModbusTcpClient("127.0.0.1", port=modbus_port, timeout=2)
+        assert client.connect()
+        m = reg.decode_block(client.read_holding_registers(0, count=reg.MAP_SIZE, device_id=1).registers)
+        client.close()
+        assert (m["state"], m["target_seq"], m["robot_frame"]) == (State.ROBOT_DISCONNECTED, 0, 1)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
 
 
 def test_rtde_without_the_robot_calibration_fails_before_ready(scene: Path, tmp_path: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import socket
 import subprocess
 import threading
@@ -10,14 +11,18 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 from conftest import PROJECT_ROOT
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
+from daemon.calibration import RobotTransform
 from daemon.publish import registers as reg
 from daemon.publish.config import ModbusConfig
 from daemon.publish.handshake import Action, Handshake, next_seq
 from daemon.publish.modbus import ModbusPublisher
+from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
 from daemon.states import State
 
 UNIT = 1
@@ -185,6 +190,39 @@ def test_client_reads_map_sees_target_acks_and_commands(publisher, client) -> No
     pub.publish(Cycle(6, [Tgt((123.4, -56.7, 30.2)), Tgt((200, 0, 0))]))  # acked object is not re-issued
     m = read_map(client)
     assert (m["target_seq"], m["target_x"]) == (2, 200.0)
+
+
+def test_robot_frame_registers_carry_the_ur_pose_when_calibrated() -> None:
+    """Board → base: base x = board x + 100, base y = −board y, base z = −board z (up): yaw 0 grasps at (π, 0, 0)."""
+    robot = RobotTransform(R=((1, 0, 0), (0, -1, 0), (0, 0, -1)), t=(100.0, 0.0, 0.0))
+    pub = ModbusPublisher(ModbusConfig(enabled=True, port=free_port(), unit_id=UNIT), lambda a: None)
+    pub.start()
+    c = ModbusTcpClient("127.0.0.1", port=pub.port, timeout=2, retries=0)
+    try:
+        assert c.connect()
+        pub.publish(Cycle(1, [Tgt((200.0, 50.0, 30.0), yaw_deg=0.0)]))
+        m = read_map(c)
+        assert m["robot_frame"] == 0 and m["robot_x"] == m["robot_rx"] == 0
+        pub.set_robot(robot)  # SIGHUP with a robot calibration: the offered record gains its robot pose
+        m = read_map(c)
+        assert m["robot_frame"] == 1 and m["target_seq"] == 1
+        assert (m["robot_x"], m["robot_y"], m["robot_z"]) == (300.0, -50.0, 30.0)
+        assert abs(abs(m["robot_rx"]) - math.pi) < 1e-4 and m["robot_ry"] == m["robot_rz"] == 0
+    finally:
+        c.close()
+        pub.stop()
+
+
+def test_tcp_pose_turns_the_tool_about_its_own_axis_with_the_part() -> None:
+    robot = RobotTransform(R=((0, 1, 0), (1, 0, 0), (0, 0, -1)), t=(0.0, 0.0, 0.0))  # x, y swapped, z up
+    for yaw in (0.0, 30.0, 90.0, 145.0):
+        pose = tcp_pose(robot, (10.0, 20.0, 5.0), yaw)
+        np.testing.assert_allclose(pose[:3], [0.020, 0.010, 0.005])
+        R, _ = cv2.Rodrigues(pose[3:])
+        np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)  # tool z straight down
+        a = math.radians(yaw)
+        np.testing.assert_allclose(R[:, 0], np.asarray(robot.R) @ [math.cos(a), math.sin(a), 0], atol=1e-12)
+        assert math.isclose(base_yaw_rad(robot, yaw), math.atan2(R[1, 0], R[0, 0]), abs_tol=1e-12)
 
 
 def test_reconnect_leaves_state_unchanged(publisher) -> None:

@@ -17,9 +17,11 @@ from pymodbus.exceptions import NoSuchIdException
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 
+from daemon.calibration import RobotTransform
 from daemon.publish import registers as reg
 from daemon.publish.config import ModbusConfig
 from daemon.publish.handshake import Action, Handshake, TargetLike, TargetRecord
+from daemon.publish.robot_frame import tcp_pose
 from daemon.states import State
 
 log = logging.getLogger(__name__)
@@ -38,14 +40,21 @@ class CycleLike(Protocol):
     number: int
 
 
-def record_values(record: TargetRecord | None, status: int) -> dict[str, float]:
-    """Map fields of the target record (all zero when there is no target)."""
+def record_values(record: TargetRecord | None, status: int, robot: RobotTransform | None = None
+                  ) -> dict[str, float]:
+    """Map fields of the target record (all zero when there is no target), in the robot frame when calibrated."""
+    values: dict[str, float] = {"robot_frame": int(robot is not None)}
     if record is None:
-        return {"target_seq": 0, "target_status": 0}
-    return {"target_seq": record.seq, "target_status": status, "target_class": record.class_id,
-            "target_rank": record.rank, "target_x": record.x_mm, "target_y": record.y_mm, "target_h": record.h_mm,
-            "target_yaw": record.yaw_deg, "target_score": record.score,
-            "target_low_confidence": int(record.low_confidence)}
+        return {**values, "target_seq": 0, "target_status": 0}
+    values.update({"target_seq": record.seq, "target_status": status, "target_class": record.class_id,
+                   "target_rank": record.rank, "target_x": record.x_mm, "target_y": record.y_mm,
+                   "target_h": record.h_mm, "target_yaw": record.yaw_deg, "target_score": record.score,
+                   "target_low_confidence": int(record.low_confidence)})
+    if robot is not None:
+        pose = tcp_pose(robot, (record.x_mm, record.y_mm, record.h_mm), record.yaw_deg)
+        values.update(zip(("robot_x", "robot_y", "robot_z"), pose[:3] * 1000.0, strict=True))
+        values.update(zip(("robot_rx", "robot_ry", "robot_rz"), pose[3:], strict=True))
+    return values
 
 
 class MapStore(ModbusServerContext):
@@ -143,10 +152,15 @@ class _TcpServer(ModbusTcpServer):
 class ModbusPublisher:
     """Serves register map v1; ``publish`` is called by the pipeline, ``on_command`` gets the PLC's actions."""
 
-    def __init__(self, config: ModbusConfig, on_command: Callable[[Action], None]) -> None:
-        """Prepare (not start) the server; ``on_command`` runs on the server thread and must not block."""
+    def __init__(self, config: ModbusConfig, on_command: Callable[[Action], None],
+                 robot: RobotTransform | None = None) -> None:
+        """Prepare (not start) the server; ``on_command`` runs on the server thread and must not block.
+
+        With ``robot`` (the board → base calibration) the target is also published in the robot frame.
+        """
         self.config = config
         self.on_command = on_command
+        self.robot = robot
         self.handshake = Handshake()
         self.epoch = secrets.randbelow(0xFFFFFFFF) + 1
         self.store = MapStore(config.unit_id, config.word_order, self._on_write)
@@ -169,7 +183,7 @@ class ModbusPublisher:
                                     "epoch": self.epoch, "detail": hs.detail, "remaining": hs.remaining,
                                     "command_done": hs.last_counter, "command_result": hs.last_result}
         values.update(self._status)
-        values.update(record_values(hs.current, hs.status))
+        values.update(record_values(hs.current, hs.status, self.robot))
         new = reg.encode_block(values, self.config.word_order)
         for a in reg.writable_addresses():
             new[a] = self.store.block[a]
@@ -197,6 +211,12 @@ class ModbusPublisher:
                 self.on_command(action)
             except Exception:
                 log.exception("modbus: on_command(%s) failed", action)
+
+    def set_robot(self, robot: RobotTransform | None) -> None:
+        """A new robot calibration (SIGHUP): the robot-frame registers follow at once."""
+        with self.store.lock:
+            self.robot = robot
+            self._rebuild()
 
     # --- pipeline side ---------------------------------------------------------------------------
     def publish(self, cycle: CycleLike) -> TargetRecord | None:

@@ -50,6 +50,8 @@ MAP_V1: tuple[Field, ...] = (
     Field("seen", 8, "uint16", "r", "Objects detected in the last cycle."),
     Field("pickable", 9, "uint16", "r", "Objects that passed pick selection in the last cycle."),
     Field("remaining", 10, "uint16", "r", "Pickable objects not yet handed out (excl. acknowledged ones)."),
+    Field("robot_frame", 11, "uint16", "r", "1 when robot_x … robot_rz hold the target in the robot base frame "
+          "(a robot calibration is loaded), else 0."),
     Field("target_seq", 12, "uint16", "r", "Sequence number of the target record; 0 = no target (skips 0)."),
     Field("target_status", 13, "uint16", "r", "0 = none, 1 = offered (waiting for ack), 2 = acknowledged."),
     Field("target_age", 14, "uint32", "r", "Time since the target was published.", unit="ms"),
@@ -61,12 +63,14 @@ MAP_V1: tuple[Field, ...] = (
     Field("target_yaw", 24, "int32", "r", "Target yaw in the board frame.", scale=100, unit="0.01°"),
     Field("target_score", 26, "uint16", "r", "Detection score × 1000.", scale=1000, unit="1/1000"),
     Field("target_low_confidence", 27, "uint16", "r", "1 when the pose is low-confidence (e.g. poor depth)."),
-    Field("robot_x", 28, "int32", "r", "Reserved (robot-frame x, 0.1 mm); reads 0 in v1.", unit="0.1 mm"),
-    Field("robot_y", 30, "int32", "r", "Reserved (robot-frame y, 0.1 mm); reads 0 in v1.", unit="0.1 mm"),
-    Field("robot_z", 32, "int32", "r", "Reserved (robot-frame z, 0.1 mm); reads 0 in v1.", unit="0.1 mm"),
-    Field("robot_rx", 34, "int32", "r", "Reserved (robot-frame rotation); reads 0 in v1.", unit="0.0001 rad"),
-    Field("robot_ry", 36, "int32", "r", "Reserved (robot-frame rotation); reads 0 in v1.", unit="0.0001 rad"),
-    Field("robot_rz", 38, "int32", "r", "Reserved (robot-frame rotation); reads 0 in v1.", unit="0.0001 rad"),
+    Field("robot_x", 28, "int32", "r", "Pick point x in the robot base frame (0 without robot calibration).",
+          scale=10, unit="0.1 mm"),
+    Field("robot_y", 30, "int32", "r", "Pick point y in the robot base frame.", scale=10, unit="0.1 mm"),
+    Field("robot_z", 32, "int32", "r", "Pick point z in the robot base frame.", scale=10, unit="0.1 mm"),
+    Field("robot_rx", 34, "int32", "r", "UR rotation vector x of the top-down grasp (tool z down, tool x along "
+          "the part).", scale=10000, unit="0.0001 rad"),
+    Field("robot_ry", 36, "int32", "r", "UR rotation vector y of the grasp.", scale=10000, unit="0.0001 rad"),
+    Field("robot_rz", 38, "int32", "r", "UR rotation vector z of the grasp.", scale=10000, unit="0.0001 rad"),
     Field("command_code", 40, "uint16", "rw", "Command to execute (table below); written by the PLC."),
     Field("command_counter", 41, "uint16", "rw", "Written by the PLC: a change of value executes command_code once."),
     Field("ack_seq", 42, "uint16", "rw", "Written by the PLC: the target_seq it accepts."),
@@ -100,7 +104,7 @@ STATE_MEANINGS: dict[State, str] = {
     State.NO_MARKERS: "too few markers agree with the baseline; the ROI cannot be resolved",
     State.DRIFT: "markers moved from the commissioning baseline: camera or board bumped; recommission",
     State.CAMERA_FAULT: "camera disconnected or failing; reconnecting",
-    State.ROBOT_DISCONNECTED: "the robot interface lost its controller (targets still computed)",
+    State.ROBOT_DISCONNECTED: "RTDE robot not connected: targets computed (status page), not handed out",
     State.STOPPING: "daemon stopping",
 }
 DETAILS: dict[int, str] = {
@@ -185,7 +189,12 @@ used (exception 1).
 * **32-bit values** (uint32/int32) span two registers. Default word order is **big-endian, high word
   first** (`word_order = "big"`); `word_order = "little"` puts the low word first. Bytes inside a
   register are always big-endian, as Modbus defines.
-* **Fixed point**: value = register value / scale (x, y, h in 0.1 mm; yaw in 0.01°; score × 1000).
+* **Fixed point**: value = register value / scale (x, y, h in 0.1 mm; yaw in 0.01°; score × 1000;
+  rotation vector in 0.0001 rad).
+* **Robot frame**: with a robot calibration (`binpick calibrate robot`) loaded, `robot_frame = 1` and
+  `robot_x` … `robot_rz` hold the pick as a UR TCP pose in the robot base (tool z pointing down, tool x
+  along the part): p[x, y, z, rx, ry, rz] after scaling to m and rad. Without one they read 0. Read
+  addresses 11–39 in one request to get the flag with its record.
 * **Consistency**: the target record (addresses {rec0}–{rec1}) is replaced as a whole under one lock;
   read it with **one** FC3 request and it is never a mix of two targets.
 * **Exceptions**: an address outside 0–{last} (or a read that runs past it) → exception code **2**
@@ -242,7 +251,7 @@ def render_markdown() -> str:
              "1" if f.scale == 1 else str(f.scale), f.unit or "–", f.access, f.description) for f in MAP_V1]
     out = [_INTRO.format(rec0=RECORD_FIRST, rec1=RECORD_LAST, last=MAP_SIZE - 1, same=SAME_OBJECT_MM,
                         memory=MEMORY_CYCLES)]
-    out.append("\n## Registers\n\nAddresses 11 and 28–39 are reserved and read 0.\n\n")
+    out.append("\n## Registers\n\n")
     out.append(_table(rows, ("address", "register", "count", "name", "type", "scale", "unit", "access",
                              "description")))
     out.append("\n## State codes (`state`)\n\n")

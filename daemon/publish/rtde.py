@@ -14,7 +14,6 @@ flag, 44 = daemon epoch, 46 = sequence number, written last; the robot program a
 from __future__ import annotations
 
 import logging
-import math
 import multiprocessing as mp
 import secrets
 import threading
@@ -22,11 +21,10 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-import numpy as np
-
 from daemon.calibration import RobotTransform
 from daemon.config import RtdeConfig
 from daemon.publish.handshake import Handshake, TargetRecord
+from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
 
 log = logging.getLogger("binpick.rtde")
 
@@ -118,10 +116,8 @@ class RtdePublisher:
 
     def to_robot(self, record: TargetRecord) -> tuple[list[tuple[int, float]], list[tuple[int, int]]]:
         """Register writes for one target (board mm → robot base m), the sequence number last."""
-        p = self.robot.apply(np.array([[record.x_mm, record.y_mm, -record.h_mm]]))[0] / 1000.0
-        d = np.asarray(self.robot.R) @ np.array([math.cos(math.radians(record.yaw_deg)),
-                                                 math.sin(math.radians(record.yaw_deg)), 0.0])
-        yaw = math.atan2(d[1], d[0])
+        p = tcp_pose(self.robot, (record.x_mm, record.y_mm, record.h_mm), record.yaw_deg)
+        yaw = base_yaw_rad(self.robot, record.yaw_deg)
         doubles = [*zip(POSE_REGISTERS, (p[0], p[1], p[2], yaw), strict=True), (SCORE_REGISTER, record.score)]
         ints = [(CLASS_REGISTER, record.class_id), (FLAG_REGISTER, int(record.low_confidence)),
                 (EPOCH_REGISTER, self.epoch), (SEQ_REGISTER, record.seq)]
