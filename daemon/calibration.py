@@ -1,7 +1,9 @@
 """The cell's calibration file: marker baseline (drift monitor), table plane, board → robot transform.
 
 Written by ``binpick calibrate`` atomically, the previous file kept as ``<name>.bak``; read by the daemon at
-start and on SIGHUP. A missing or corrupt file is reported with its path and the key, never half-used.
+start and on SIGHUP. The file is versioned: its format tag, the time and tool version of the last write, and
+for each step (``steps``) when it ran, on what, and its residual. A missing or corrupt file is reported with
+its path and the key, never half-used.
 """
 
 from __future__ import annotations
@@ -57,9 +59,26 @@ class RobotTransform:
     R: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
     t: tuple[float, float, float]
     residuals_mm: tuple[float, ...] = ()
+    point_names: tuple[str, ...] = ()
+    """Which taught point each residual belongs to (e.g. ``marker 0``)."""
 
     def apply(self, points_mm: np.ndarray) -> np.ndarray:
         return np.asarray(points_mm, float) @ np.asarray(self.R).T + np.asarray(self.t)
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """When and how one commissioning step was last run, with its residual (the audit trail of the file)."""
+
+    time: str
+    tool_version: str
+    source: str
+    """The camera backend or the recording the step measured."""
+    frames: int
+    residual: float
+    residual_unit: str
+    summary: dict[str, Any] = field(default_factory=dict)
+    """The step's headline figures, as reported (free-form, for people and audits)."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +88,7 @@ class Calibration:
     baseline: MarkerBaseline | None = None
     table: TablePlane | None = None
     robot: RobotTransform | None = None
+    steps: dict[str, StepRecord] = field(default_factory=dict)
     created: str = ""
     tool_version: str = __version__
     notes: dict[str, Any] = field(default_factory=dict)
@@ -89,10 +109,20 @@ def load_calibration(path: str | Path) -> Calibration:
     return cal
 
 
+def now_stamp() -> str:
+    """Local time with its UTC offset, as stored in the file."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def load_or_new_calibration(path: str | Path) -> Calibration:
+    """The calibration at ``path`` to be updated by a step, or an empty one if there is none yet."""
+    return load_calibration(path) if Path(path).exists() else Calibration()
+
+
 def save_calibration(cal: Calibration, path: str | Path) -> Path:
     """Write atomically, keeping the previous file as ``.bak``; stamps the time and tool version."""
     path = Path(path)
-    stamped = Calibration(**{**cal.__dict__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    stamped = Calibration(**{**cal.__dict__, "created": now_stamp(),
                              "tool_version": __version__})
     if path.exists():  # the current file stays in place until the new one replaces it
         write_bytes_atomic(path.with_name(path.name + ".bak"), path.read_bytes())

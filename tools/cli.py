@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("tools.bench_cmd", "time the perception cycle per stage (FORMATS.md §4)"),
     "demo": ("tools.demo", "generate a few paper-like scenes and an annotated preview of markers, ROI, ground truth"),
     "record": ("tools.record_cmd", "record the configured camera (OAK-D, RealSense or replay) into a recording"),
+    "calibrate": ("tools.calibrate.cli", "commission a cell: markers, table, baseline, robot, verify, repeatability"),
 }
 
 

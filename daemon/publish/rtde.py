@@ -2,9 +2,9 @@
 
 ur_rtde holds the GIL while it connects, a controller that accepts TCP but never answers freezes every thread,
 and destroying an interface whose peer closed can abort the process (DESIGN.md). So the library lives in a
-worker process; a thread of the daemon talks to it over a pipe with a timeout, kills and restarts it when it
-does not answer, and reports ``robot disconnected`` meanwhile. The pipeline only hands over its latest cycle,
-so nothing here can stall it.
+worker process (daemon/publish/worker.py); a thread of the daemon talks to it with a timeout, kills and
+restarts it when it does not answer, and reports ``robot disconnected`` meanwhile. The pipeline only hands
+over its latest cycle, so nothing here can stall it.
 
 Registers (upper range, clear of 47 that ur_rtde uses itself): input doubles 42–46 = x, y, z (m, robot
 base), yaw (rad about base z, for a top-down grasp), score; input ints 42 = class id, 43 = low-confidence
@@ -14,7 +14,6 @@ flag, 44 = daemon epoch, 46 = sequence number, written last; the robot program a
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import secrets
 import threading
 import time
@@ -25,6 +24,7 @@ from daemon.calibration import RobotTransform
 from daemon.config import RtdeConfig
 from daemon.publish.handshake import Handshake, TargetRecord
 from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
+from daemon.publish.worker import SupervisedWorker
 
 log = logging.getLogger("binpick.rtde")
 
@@ -74,9 +74,7 @@ class RtdePublisher:
         self.epoch = secrets.randbits(31)
         self.connected = False
         self.faults = 0
-        self._ctx = mp.get_context("spawn")
-        self._proc: Any = None
-        self._conn: Connection | None = None
+        self._worker = SupervisedWorker(_worker, config.host)
         self._retry_at = 0.0
         self._written: int | None = None
         self._lock = threading.Lock()
@@ -85,33 +83,24 @@ class RtdePublisher:
         self._thread: threading.Thread | None = None
 
     def _start(self) -> None:
-        parent, child = self._ctx.Pipe()
-        self._proc = self._ctx.Process(target=_worker, args=(self.config.host, child), daemon=True)
-        self._proc.start()
-        self._conn = parent
-        if not parent.poll(self.config.timeout_s * 3) or parent.recv()[0] != "ready":
-            raise TimeoutError(f"robot controller {self.config.host} did not answer")
+        try:
+            self._worker.start(self.config.timeout_s * 3)
+        except TimeoutError:
+            raise TimeoutError(f"robot controller {self.config.host} did not answer") from None
         self._written = None
 
     def _call(self, op: str, arg: Any = None) -> Any:
-        assert self._conn is not None
-        self._conn.send((op, arg))
-        if not self._conn.poll(self.config.timeout_s):
-            raise TimeoutError("robot interface did not answer")
-        status, value = self._conn.recv()
-        if status != "ok":
-            raise ConnectionError(value)
-        return value
+        try:
+            return self._worker.call(op, arg, timeout_s=self.config.timeout_s)
+        except TimeoutError:
+            raise TimeoutError("robot interface did not answer") from None
 
     def _fail(self, reason: str) -> None:
-        if self.connected or self._proc is not None:
+        if self.connected or self._worker.running:
             log.warning("robot disconnected: %s", reason)
         self.faults += 1
         self.connected = False
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.join(1.0)
-        self._proc, self._conn = None, None
+        self._worker.kill()
         self._retry_at = time.monotonic() + self.config.restart_s
 
     def to_robot(self, record: TargetRecord) -> tuple[list[tuple[int, float]], list[tuple[int, int]]]:
@@ -143,7 +132,7 @@ class RtdePublisher:
 
     def step(self, cycle: Any) -> TargetRecord | None:
         """One round: keep the worker alive, read the robot's ack, write a new target when it is time."""
-        if self._proc is None:
+        if not self._worker.running:
             if time.monotonic() < self._retry_at:
                 return None
             try:
@@ -177,8 +166,5 @@ class RtdePublisher:
         self._stopping.set()
         if self._thread is not None:
             self._thread.join(self.config.timeout_s * 4)
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.join(1.0)
-        self._proc, self._conn = None, None
+        self._worker.kill()
 
