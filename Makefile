@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint model clean
+.PHONY: demo test lint model clean install
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (binpick needs Python >= 3.11)"; exit 1; }
@@ -33,6 +33,13 @@ model: $(STAMP)
 	    --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
 	$(BIN)/binpick eval --dataset $(DATA)/test_paper --model models/binpick-pens.int8.onnx \
 	    --json runs/shipped/eval_test.json --plots runs/shipped/plots --update-card
+
+# Install on the cell PC (docs/deployment.md): the venv under $(PREFIX) (no PyTorch), the systemd units, the udev
+# rules and /etc/binpick/binpick.toml. `sudo make install`; DESTDIR=DIR stages the tree under DIR instead of /;
+# EXTRAS=oak (or oak,realsense) adds the camera SDK.
+PREFIX ?= /opt/binpick
+install:
+	PYTHON='$(PYTHON)' DESTDIR='$(DESTDIR)' PREFIX='$(PREFIX)' EXTRAS='$(EXTRAS)' sh scripts/install.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
