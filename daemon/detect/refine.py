@@ -29,8 +29,10 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
     gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY).astype(np.float32) if roi.ndim == 3 else roi.astype(np.float32)
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    # per pixel, |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
+    re, im, mag2 = gx * gx - gy * gy, 2.0 * gx * gy, gx * gx + gy * gy
     h, w = gray.shape
-    window = np.deg2rad(window_deg)
+    cos_window = np.cos(np.deg2rad(2.0 * window_deg))
     for k, box in enumerate(out):
         region = box.copy()
         region[3] *= widen
@@ -41,14 +43,16 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
             continue
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.fillConvexPoly(mask, np.rint((quad - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
-        ys, xs = np.nonzero(mask)
-        ax, ay = gx[y0:y1, x0:x1][ys, xs], gy[y0:y1, x0:x1][ys, xs]
+        inside = mask.astype(bool)
+        a, b, m = re[y0:y1, x0:x1][inside], im[y0:y1, x0:x1][inside], mag2[y0:y1, x0:x1][inside]
         # with y pointing down, the long edges' normal of a box at CCW angle a points at 90° − a
         normal = np.deg2rad(90.0 - box[4])
-        turn = np.exp(2j * (np.arctan2(ay, ax) - normal))
-        weight = (ax * ax + ay * ay) * (np.abs(np.angle(turn)) / 2 < window)
-        if weight.sum() < MIN_WEIGHT:
+        c, s = np.cos(2.0 * normal), np.sin(2.0 * normal)
+        # the gradient turned by −normal: within ±window of the normal iff cos(2·(θ − normal)) > cos(2·window)
+        turned_re, turned_im = a * c + b * s, b * c - a * s
+        near = turned_re > cos_window * m
+        if m[near].sum() < MIN_WEIGHT:
             continue
-        mean_normal = normal + 0.5 * np.angle(np.sum(weight * turn))
+        mean_normal = normal + 0.5 * np.arctan2(turned_im[near].sum(), turned_re[near].sum())
         out[k, 4] = (90.0 - np.degrees(mean_normal)) % 180.0
     return out
