@@ -48,8 +48,10 @@ def scale_rboxes(boxes: np.ndarray, scale: float) -> np.ndarray:
 
 def put_label(image: np.ndarray, text: str, origin: tuple[int, int], color: tuple[int, int, int] = WHITE,
               size: float = 0.4) -> None:
-    """Text with a dark outline, readable on any background (drawn in place)."""
-    cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, size, (0, 0, 0), 3, cv2.LINE_AA)
+    """Text on a dark box, readable on any background and crisp at small sizes (drawn in place)."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, size, 1)
+    x, y = origin
+    cv2.rectangle(image, (x - 2, y - h - 2), (x + w + 1, y + base), (0, 0, 0), cv2.FILLED)
     cv2.putText(image, text, origin, cv2.FONT_HERSHEY_SIMPLEX, size, color, 1, cv2.LINE_AA)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from daemon.annotate import GREEN, RED
+from daemon.annotate import GREEN, RED, put_label
 from daemon.atomic import write_png_atomic
 from daemon.board import ROI_MARKER_IDS
 from daemon.markers import MarkerDetector
@@ -108,14 +108,6 @@ def run(cell: Cell, prompt: Prompter, *, frames: int, picture: Path, spacing_tol
     return report
 
 
-def _label(image: np.ndarray, text: str, origin: tuple[int, int], color: tuple[int, int, int], size: float) -> None:
-    """Text on a dark box (an outline drawn thicker would be wider than the text and smear it)."""
-    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, size, 1)
-    x, y = origin
-    cv2.rectangle(image, (x - 2, y - h - 3), (x + w + 2, y + base), (0, 0, 0), cv2.FILLED)
-    cv2.putText(image, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, size, color, 1, cv2.LINE_AA)
-
-
 PICTURE_SCALE = 2
 """The picture is drawn at twice the camera resolution so that labels stay legible."""
 
@@ -136,16 +128,16 @@ def _save_picture(image: np.ndarray, s: Survey, report: StepReport, path: Path, 
         pa, pb = px(s.centres_px[a]), px(s.centres_px[b])
         cv2.line(image, tuple(int(c) for c in np.rint(pa)), tuple(int(c) for c in np.rint(pb)), color, 2, cv2.LINE_AA)
         mid = np.rint((pa + pb) / 2 + (8, -8)).astype(int)
-        _label(image, f"{v['measured']:.1f} mm (config {v['configured']:.0f})", (int(mid[0]), int(mid[1])), color,
+        put_label(image, f"{v['measured']:.1f} mm (config {v['configured']:.0f})", (int(mid[0]), int(mid[1])), color,
                   0.55)
     for i, quad in s.corners_px.items():
         q = px(quad)
         cv2.polylines(image, [np.rint(q * 16).astype(np.int32)], True, GREEN, 2, cv2.LINE_AA, shift=4)
         cv2.drawMarker(image, tuple(int(c) for c in np.rint(px(s.centres_px[i]))), GREEN, cv2.MARKER_CROSS, 12, 1,
                        cv2.LINE_AA)
-        _label(image, f"ID{i} sharpness {s.sharpness[i]:.2f}", (int(q[:, 0].min()) - 20, int(q[:, 1].min()) - 10),
+        put_label(image, f"ID{i} sharpness {s.sharpness[i]:.2f}", (int(q[:, 0].min()) - 20, int(q[:, 1].min()) - 10),
                   GREEN, 0.5)
-    _label(image, f"calibrate markers: {'PASS' if report.ok else 'FAIL'}", (12, 30), GREEN if report.ok else RED,
+    put_label(image, f"calibrate markers: {'PASS' if report.ok else 'FAIL'}", (12, 30), GREEN if report.ok else RED,
               0.8)
     write_png_atomic(path, image)
     report.written.append(str(path))
