@@ -132,8 +132,10 @@ def parse_recording_info(data: Any, path: Path) -> RecordingInfo:
         raise RecordingError(path, "camera: missing or not an object")
     try:
         width, height = int(cam["width"]), int(cam["height"])
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
         raise RecordingError(path, "camera.width/height: expected integers") from None
+    if width <= 0 or height <= 0:
+        raise RecordingError(path, f"camera.width/height: expected positive sizes, got {width}x{height}")
     K = _matrix(cam.get("K"), (3, 3), path, "camera.K")
     dist = _matrix(cam.get("dist", [0.0] * 5), (5,), path, "camera.dist")
     unit = cam.get("depth_unit_mm", 1.0)
@@ -232,9 +234,10 @@ class Recording:
 
     @staticmethod
     def _image(path: Path, dtype: type, channels: int) -> np.ndarray:
-        if not path.is_file():
-            raise RecordingError(path, "file missing")
-        raw = np.fromfile(path, dtype=np.uint8)
+        try:
+            raw = np.fromfile(path, dtype=np.uint8)
+        except OSError as e:  # missing, or removed/unreadable between listing and reading
+            raise RecordingError(path, "file missing" if not path.exists() else f"unreadable ({e})") from None
         img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
         if img is None:
             raise RecordingError(path, "not a readable PNG image")

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("tools.demo", "generate a few paper-like scenes and an annotated preview of markers, ROI, ground truth"),
     "record": ("tools.record_cmd", "record the configured camera (OAK-D, RealSense or replay) into a recording"),
     "calibrate": ("tools.calibrate.cli", "commission a cell: markers, table, baseline, robot, verify, repeatability"),
+    "soak": ("tools.reliability.cli", "reliability: soak the daemon, run the fault matrix (--faults), fuzz (--fuzz)"),
 }
 
 
