@@ -14,15 +14,19 @@ import numpy as np
 from daemon.board import ROI_MARKER_IDS, Board
 
 
-def detector_parameters() -> cv2.aruco.DetectorParameters:
-    """Parameters tuned for small (~20 px) markers: sub-pixel corners, finer perspective removal."""
+def detector_parameters(window: bool = False) -> cv2.aruco.DetectorParameters:
+    """Parameters tuned for small (~20 px) markers: sub-pixel corners, finer perspective removal.
+
+    ``window``: for the search around a marker's last corners, three adaptive thresholds instead of six
+    suffice (its size is known; a miss falls back to the full search).
+    """
     p = cv2.aruco.DetectorParameters()
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     p.cornerRefinementWinSize = 3
     p.perspectiveRemovePixelPerCell = 8
-    p.adaptiveThreshWinSizeMin = 3
-    p.adaptiveThreshWinSizeMax = 33
-    p.adaptiveThreshWinSizeStep = 6
+    p.adaptiveThreshWinSizeMin = 7 if window else 3
+    p.adaptiveThreshWinSizeMax = 23 if window else 33
+    p.adaptiveThreshWinSizeStep = 8 if window else 6
     p.minMarkerPerimeterRate = 0.02
     return p
 
@@ -33,6 +37,7 @@ class MarkerDetector:
     def __init__(self, board: Board) -> None:
         self.board = board
         self._detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters())
+        self._window_detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters(window=True))
 
     def detect(self, image: np.ndarray, near: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """Marker id → (4, 2) float corners (TL, TR, BR, BL) for the board's markers found in ``image``.
@@ -55,11 +60,12 @@ class MarkerDetector:
         x1, y1 = np.minimum(np.ceil(quad.max(axis=0) + side).astype(int) + 1, gray.shape[::-1])
         if x0 >= x1 or y0 >= y1:
             return {}
-        found = self._search(gray[y0:y1, x0:x1], (x0, y0))
+        found = self._search(gray[y0:y1, x0:x1], (x0, y0), self._window_detector)
         return {marker_id: found[marker_id]} if marker_id in found else {}
 
-    def _search(self, gray: np.ndarray, offset: tuple[int, int]) -> dict[int, np.ndarray]:
-        corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(gray))
+    def _search(self, gray: np.ndarray, offset: tuple[int, int], detector: cv2.aruco.ArucoDetector | None = None
+                ) -> dict[int, np.ndarray]:
+        corners, ids, _ = (detector or self._detector).detectMarkers(np.ascontiguousarray(gray))
         found: dict[int, np.ndarray] = {}
         if ids is None:
             return found

@@ -21,6 +21,8 @@ INNER_WIDTH = 0.5
 INNER_LENGTH = 0.8
 """Share of the box's width and length whose depth is used (the rim of a box sees the floor behind it)."""
 MIN_DEPTH_PIXELS = 12
+MAX_SLOPE = float(np.tan(np.deg2rad(35.0)))
+"""A fitted tilt steeper than this is a fit across two parts, not one part: the median is used instead."""
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
 
@@ -115,18 +117,29 @@ def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: l
     return depth_patch(depth_mm, quad_px, exclude_px).select(range(len(exclude_px)))
 
 
+def median(values: np.ndarray) -> float:
+    """Median of a 1-D array by partial sorting (``np.median`` costs several times more on small arrays)."""
+    n = len(values)
+    half = n // 2
+    if n % 2:
+        return float(np.partition(values, half)[half])
+    part = np.partition(values, (half - 1, half))
+    return float(0.5 * (part[half - 1] + part[half]))
+
+
 def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> float:
     """Height at s = 0 of a robust straight-line fit h(s) along the object's axis (tilted parts, one end hidden)."""
-    med = float(np.median(h_mm))
-    mad = float(np.median(np.abs(h_mm - med)))
+    med = median(h_mm)
+    mad = median(np.abs(h_mm - med))
     keep = np.abs(h_mm - med) <= max(3.0, 3.0 * 1.4826 * mad)
     s, h = s_mm[keep], h_mm[keep]
     if len(s) < MIN_DEPTH_PIXELS or np.ptp(s) < 15.0:
-        return float(np.median(h))
-    slope, intercept = np.polyfit(s, h, 1)
-    if abs(slope) > np.tan(np.deg2rad(35)):
-        return float(np.median(h))
-    return float(intercept)
+        return median(h)
+    ds = s - s.mean()
+    slope = float(ds @ (h - h.mean()) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
+    if abs(slope) > MAX_SLOPE:
+        return median(h)
+    return float(h.mean() - slope * s.mean())
 
 
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -169,26 +182,27 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     """
     rbox = np.asarray(rbox, dtype=np.float64)
     px, z, share = object_depth_pixels(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
-    return _pose_from_depth(rbox, H_inv, K, pose, px, z, share, fallback_height_mm=fallback_height_mm,
-                            part_thickness_mm=part_thickness_mm, min_valid_share=min_valid_share)
+    return _pose_from_depth(rbox, H_inv, np.linalg.inv(K), pose, px, z, share,
+                            fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
+                            min_valid_share=min_valid_share)
 
 
-def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K: np.ndarray, pose: BoardPose, px: np.ndarray,
+def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, px: np.ndarray,
                      z: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
     """``metric_pose`` from the object's selected depth pixels."""
-    K_inv = np.linalg.inv(K)
-    origin, centre_dir = _ray_to_board(pose, K_inv, roi_to_image(H_inv, rbox[None, :2]))
-    # the long axis: two points on it, back-projected onto the board plane first to get its direction
+    # the centre and two points on the long axis (for its direction), as rays in the board frame
     a = np.deg2rad(rbox[4])
     half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
-    _, end_dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, np.stack([rbox[:2] - half, rbox[:2] + half])))
+    origin, dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, np.stack([rbox[:2], rbox[:2] - half,
+                                                                             rbox[:2] + half])))
+    centre_dir, end_dirs = dirs[:1], dirs[1:]
     low = len(z) < MIN_DEPTH_PIXELS or share < min_valid_share
     if low:
         h = fallback_height_mm
     else:
         points = _board_points(px, z, K_inv, pose)
-        guess = _on_height(origin, centre_dir, float(np.median(-points[:, 2])))[0]
+        guess = _on_height(origin, centre_dir, median(-points[:, 2]))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
         axis = (ends[1] - ends[0])[:2] / max(np.linalg.norm((ends[1] - ends[0])[:2]), 1e-9)
         h = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
@@ -213,7 +227,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     rough = []
     for p in patches:
         px, z, _ = p.select(range(len(boxes) - 1))
-        rough.append(float(np.median(-_board_points(px, z, K_inv, pose)[:, 2])) if len(z) >= MIN_DEPTH_PIXELS
+        rough.append(median(-_board_points(px, z, K_inv, pose)[:, 2]) if len(z) >= MIN_DEPTH_PIXELS
                      else None)
     poses = []
     for k, (b, p) in enumerate(zip(boxes, patches, strict=True)):
@@ -221,7 +235,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m, j in enumerate(others) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         px, z, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K, pose, px, z, share, fallback_height_mm=fallback_height_mm,
+        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, px, z, share, fallback_height_mm=fallback_height_mm,
                                       part_thickness_mm=part_thickness_mm))
     return poses
 

@@ -24,7 +24,7 @@ from daemon.geometry.iou import (
     rbox_iou,
     rbox_iou_matrix,
 )
-from daemon.geometry.nms import rotated_nms, vote_boxes
+from daemon.geometry.nms import nms_with_voting, rotated_nms
 from daemon.geometry.rbox import rbox_to_corners
 
 PEN = (70.0, 18.0)  # a pen in the 300 px ROI, length × width
@@ -410,6 +410,19 @@ def test_iou_exceeds_decides_exactly_like_the_polygon_iou(threshold: float) -> N
     assert np.array_equal(iou_exceeds(a[0], b, threshold), rbox_iou(a[0], b) > threshold)  # broadcasting
 
 
+def test_iou_exceeds_in_small_batches_agrees_with_the_polygon_iou() -> None:
+    """Few undecided pairs go to OpenCV's float32 clipper: the same decisions except within 1e-5 of the threshold."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(1, 40))
+        a = np.column_stack([rng.uniform(0, 3000, (n, 2)), rng.uniform(40, 100, n), rng.uniform(8, 25, n),
+                             rng.uniform(0, 180, n)])
+        b = a + np.column_stack([rng.normal(0, 8, (n, 2)), np.zeros((n, 2)), rng.normal(0, 20, n)])
+        iou = rbox_iou(a, b)
+        got = iou_exceeds(a, b, 0.3)
+        assert np.all((got == (iou > 0.3)) | (np.abs(iou - 0.3) < 1e-5))
+
+
 def test_iou_exceeds_on_boxes_equal_up_to_a_half_turn() -> None:
     box = np.array([150.0, 150.0, *PEN, 10.0])
     turns = box + np.array([[0, 0, 0, 0, 0], [0, 0, 0, 0, 180], [0, 0, 0, 0, 90]])
@@ -497,14 +510,26 @@ def test_voting_averages_the_duplicates_by_score_and_leaves_neighbours_alone() -
     boxes = np.array([[100, 100, 70, 18, 30], [102, 100, 74, 18, 32], [200, 200, 70, 18, 90],
                       [100, 118, 70, 18, 30]], float)  # the last one: a parallel neighbour, IoU 0 with the first
     scores = np.array([0.9, 0.3, 0.8, 0.7])
-    voted = vote_boxes(boxes, scores, [0, 2, 3], 0.6)
+    keep, voted = nms_with_voting(boxes, scores, 0.3, 0.6)
+    assert keep.tolist() == rotated_nms(boxes, scores, 0.3).tolist() == [0, 2, 3]
     np.testing.assert_allclose(voted[0], [100.5, 100, 71, 18, 30.5], atol=1e-3)  # circular mean of 30°, 32°
     np.testing.assert_allclose(voted[1:], boxes[2:])
 
 
 def test_voting_averages_angles_across_the_wrap_and_respects_classes() -> None:
     boxes = np.array([[100, 100, 70, 18, 179], [100, 100, 70, 18, 1], [100, 100, 70, 18, 3]], float)
-    voted = vote_boxes(boxes, [0.5, 0.5, 0.9], [0, 2], 0.6, class_ids=[1, 1, 2])
-    assert voted[0, 4] == pytest.approx(0.0, abs=1e-9) or voted[0, 4] == pytest.approx(180.0, abs=1e-9)
-    np.testing.assert_allclose(voted[1], boxes[2])
-    assert vote_boxes(boxes, [0.5, 0.5, 0.9], [], 0.6).shape == (0, 5)
+    keep, voted = nms_with_voting(boxes, [0.5, 0.5, 0.9], 0.3, 0.6, class_ids=[1, 1, 2])
+    assert keep.tolist() == [2, 0]
+    np.testing.assert_allclose(voted[0], boxes[2])
+    assert voted[1, 4] == pytest.approx(0.0, abs=1e-9) or voted[1, 4] == pytest.approx(180.0, abs=1e-9)
+    keep, voted = nms_with_voting(boxes, [0.5, 0.5, 0.9], 0.3, 0.6, max_output=0)
+    assert keep.shape == (0,) and voted.shape == (0, 5)
+
+
+def test_voting_includes_duplicates_an_earlier_box_suppressed() -> None:
+    """A box voted on by every overlapping candidate, also those a higher box already suppressed."""
+    boxes = np.array([[100, 100, 70, 18, 0], [100, 106, 70, 18, 0], [100, 112, 70, 18, 0]], float)
+    scores = np.array([0.9, 0.5, 0.8])  # IoU(0, 2) = 0.2: both kept; 1 overlaps both by 0.5
+    keep, voted = nms_with_voting(boxes, scores, 0.3, 0.45)
+    assert keep.tolist() == [0, 2]
+    np.testing.assert_allclose(voted[:, 1], [(0.9 * 100 + 0.5 * 106) / 1.4, (0.8 * 112 + 0.5 * 106) / 1.3])

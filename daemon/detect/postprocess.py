@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from daemon.detect.encoding import decode
-from daemon.geometry.nms import rotated_nms, vote_boxes
+from daemon.geometry.nms import nms_with_voting, rotated_nms
 
 VOTE_IOU = 0.6
 """Box-voting overlap: on the test set it cuts the along-axis centre error of matched pens by a fifth."""
@@ -49,10 +49,11 @@ def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, varianc
     ``vote_iou`` (None: the NMS winners as they are).
     """
     if logits.shape[1] == 2:  # one class: the softmax of two logits is a sigmoid of their difference
-        scores = 1.0 / (1.0 + np.exp(-(logits[:, 1] - logits[:, 0])))
-        cand = np.flatnonzero(scores > score_threshold)
+        margin = logits[:, 1] - logits[:, 0]
+        t = min(max(score_threshold, 1e-12), 1.0 - 1e-12)
+        cand = np.flatnonzero(margin > np.log(t / (1.0 - t)))  # sigmoid(margin) > t, without exp over all priors
         cls = np.ones(len(cand), np.int64)
-        cand_scores = scores[cand]
+        cand_scores = 1.0 / (1.0 + np.exp(-margin[cand].astype(np.float64)))
     else:
         fg = class_probabilities(logits)[:, 1:]
         cls0 = fg.argmax(axis=1)
@@ -66,6 +67,8 @@ def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, varianc
         top = np.argpartition(-cand_scores, pre_nms_top_k)[:pre_nms_top_k]
         cand, cls, cand_scores = cand[top], cls[top], cand_scores[top]
     boxes = decode(loc[cand], priors[cand], variances)
-    keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls)
-    kept = boxes[keep] if vote_iou is None else vote_boxes(boxes, cand_scores, keep, vote_iou, class_ids=cls)
-    return Detections(kept, cand_scores[keep], cls[keep])
+    if vote_iou is None:
+        keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls)
+        return Detections(boxes[keep], cand_scores[keep], cls[keep])
+    keep, voted = nms_with_voting(boxes, cand_scores, nms_iou, vote_iou, max_output=max_detections, class_ids=cls)
+    return Detections(voted, cand_scores[keep], cls[keep])

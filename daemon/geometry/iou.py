@@ -2,9 +2,10 @@
 
 The intersection of two rectangles is clipped exactly (Sutherland–Hodgman: the corners of ``a`` clipped by the
 four half-planes of ``b`` in fixed-size vertex buffers of 4, 5, … 8 slots, as each clip adds at most one
-vertex). No OpenCV: ``cv2.rotatedRectangleIntersection`` is imprecise near identical and edge-sharing boxes.
-Each pair is clipped in a frame centred on ``b``, so boxes far from the origin lose no precision, and pairs
-whose circumscribed circles are disjoint are never clipped. Paired forms broadcast their arguments like NumPy
+vertex); not ``cv2.rotatedRectangleIntersection``, which is imprecise near identical and edge-sharing boxes.
+Only threshold decisions on a handful of pairs (NMS) clip with ``cv2.intersectConvexConvex``. Each pair is
+clipped in a frame centred on ``b``, so boxes far from the origin lose no precision, and pairs whose
+circumscribed circles are disjoint are never clipped. Paired forms broadcast their arguments like NumPy
 (``(..., 5)`` against ``(..., 5)``); ``*_matrix`` forms take ``(N, 5)`` and ``(M, 5)`` and return ``(N, M)``.
 
 ArIoU (DRBox-v2): ``ArIoU(A, B) = IoU(Â, B) · w(θA − θB)`` where Â is A turned about its own centre to B's
@@ -17,11 +18,16 @@ written with its sides swapped and its angle turned by 90° is the same polygon 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
 from daemon.geometry.rbox import _as_boxes, rbox_to_corners
 
+_FEW_PAIRS = 64
+"""Up to this many pairs, threshold decisions clip with OpenCV pair by pair (``_few_intersection_areas``)."""
 _CHUNK_PAIRS = 8192  # pairs per vectorised batch: temporaries stay small enough for the CPU cache
 # Signed distances within this fraction of the pair's size count as "on the line", so that coincident edges are
 # classified consistently (no sliver vertices); the area error it allows is ~1e-12 · size².
@@ -94,6 +100,20 @@ def _clip_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         dist = half - sign * (x * ux + y * uy)
         x, y, count = _clip_half_plane(x, y, count, np.where(np.abs(dist) <= snap, 0.0, dist))
     return polygon_area(np.stack([x, y], axis=-1))
+
+
+def _few_intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection areas of a few paired boxes by OpenCV's convex clipper, one pair at a time.
+
+    Vectorised clipping costs ~0.4 ms per call however few pairs it gets; ``cv2.intersectConvexConvex`` costs
+    ~2 µs per pair. It works in float32, so each pair is clipped relative to b's centre (~1e-3 px² of rounding
+    for 100 px boxes, an IoU error ~1e-6): only for decisions against a threshold, never for reported IoUs.
+    """
+    rel = a.copy()
+    rel[:, :2] -= b[:, :2]
+    ca = rbox_to_corners(rel).astype(np.float32)
+    cb = rbox_to_corners(np.column_stack([np.zeros((len(b), 2)), b[:, 2:]])).astype(np.float32)
+    return np.array([cv2.intersectConvexConvex(p, q)[0] for p, q in zip(ca, cb, strict=True)], dtype=np.float64)
 
 
 def _intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -195,27 +215,44 @@ def _turn_loss_bound(length: np.ndarray, width: np.ndarray, delta: np.ndarray) -
 
 
 def iou_exceeds(a: ArrayLike, b: ArrayLike, threshold: float) -> np.ndarray:
-    """``rbox_iou(a, b) > threshold`` for paired boxes (broadcast like NumPy), clipping only the undecided pairs.
+    """``rbox_iou(a, b) > threshold`` for paired boxes (broadcast like NumPy), clipping only the undecided pairs."""
+    fa, fb, shape = _paired(a, b)
+    return iou_exceeds_each(fa, fb, (threshold,))[0].reshape(shape)
+
+
+def iou_exceeds_each(a: np.ndarray, b: np.ndarray, thresholds: Sequence[float],
+                     wanted: Sequence[np.ndarray | None] | None = None) -> list[np.ndarray]:
+    """``rbox_iou(a, b) > t`` for each threshold, for paired ``(P, 5)`` boxes, with one clipping call at most.
+
+    ``wanted[k]`` (bool per pair, None = all) restricts where threshold k's answer is needed; elsewhere it may
+    be left undecided (False).
 
     A box A and its copy Â turned about its centre by δ (the angle difference to the other box, mod 180°) onto
     the other's axis have equal areas, so |∩(A, B) − ∩(Â, B)| ≤ area(A − Â) (``_turn_loss_bound``). The
     closed-form ∩(Â, B) ± that bound decides most pairs of near-duplicates (NMS, box voting) without clipping;
-    crossing pairs are decided by the area of the parallelogram where their long strips cross.
+    crossing pairs are decided by the area of the parallelogram where their long strips cross. The pairs left
+    undecided at any of the thresholds are clipped exactly, together.
     """
-    a, b, shape = _paired(a, b)
     area_a, area_b = a[:, 2] * a[:, 3], b[:, 2] * b[:, 3]
     delta = np.deg2rad(np.abs((a[:, 4] - b[:, 4] + 90.0) % 180.0 - 90.0))
     slack = _turn_loss_bound(a[:, 2], a[:, 3], delta) + 1e-9 * (area_a + area_b)
     turned, cap = _turned_intersection(a, b), np.minimum(area_a, area_b)
     # crossing boxes meet inside the parallelogram where their long strips cross: w_a·w_b / sin δ
     crossing = np.divide(a[:, 3] * b[:, 3], np.sin(delta), out=np.full_like(delta, np.inf), where=delta > 1e-6)
-    surely = _iou(np.clip(turned - slack, 0.0, cap), area_a, area_b) > threshold
-    maybe = _iou(np.clip(np.minimum(turned + slack, crossing * (1 + 1e-9)), 0.0, cap), area_a, area_b) > threshold
-    out = surely.copy()
-    undecided = np.flatnonzero(maybe & ~surely)
+    low = _iou(np.clip(turned - slack, 0.0, cap), area_a, area_b)
+    high = _iou(np.clip(np.minimum(turned + slack, crossing * (1 + 1e-9)), 0.0, cap), area_a, area_b)
+    out = [low > t for t in thresholds]
+    wanted = wanted or [None] * len(thresholds)
+    open_ = [(high > t) & ~sure & (True if w is None else w) for t, sure, w in zip(thresholds, out, wanted,
+                                                                                   strict=True)]
+    undecided = np.flatnonzero(np.any(open_, axis=0))
     if len(undecided):
-        out[undecided] = _paired_iou(a[undecided], b[undecided]) > threshold
-    return out.reshape(shape)
+        ua, ub = a[undecided], b[undecided]
+        inter = _few_intersection_areas(ua, ub) if len(undecided) <= _FEW_PAIRS else _intersection_areas(ua, ub)
+        exact = _iou(inter, area_a[undecided], area_b[undecided])
+        for t, decided in zip(thresholds, out, strict=True):
+            decided[undecided] = exact > t
+    return out
 
 
 def rbox_intersection_area(a: ArrayLike, b: ArrayLike) -> np.ndarray:
