@@ -14,19 +14,21 @@ import numpy as np
 from daemon.board import ROI_MARKER_IDS, Board
 
 
-def detector_parameters(window: bool = False) -> cv2.aruco.DetectorParameters:
+def detector_parameters() -> cv2.aruco.DetectorParameters:
     """Parameters tuned for small (~20 px) markers: sub-pixel corners, finer perspective removal.
 
-    ``window``: for the search around a marker's last corners, three adaptive thresholds instead of six
-    suffice (its size is known; a miss falls back to the full search).
+    The search around a marker's last corners uses the same ones: the corners found in a window and in the
+    whole image must be the same, so that a snapshot replayed alone gives the targets of its cycle.
     """
     p = cv2.aruco.DetectorParameters()
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     p.cornerRefinementWinSize = 3
     p.perspectiveRemovePixelPerCell = 8
-    p.adaptiveThreshWinSizeMin = 7 if window else 3
-    p.adaptiveThreshWinSizeMax = 23 if window else 33
-    p.adaptiveThreshWinSizeStep = 8 if window else 6
+    # four adaptive-threshold windows, 5 to 29 px: all four markers in 300/301 paper-preset frames (the real
+    # frame's ID1 touches the bin) and 397/400 training frames, as many as six windows from 3 to 33 px found
+    p.adaptiveThreshWinSizeMin = 5
+    p.adaptiveThreshWinSizeMax = 29
+    p.adaptiveThreshWinSizeStep = 8
     p.minMarkerPerimeterRate = 0.02
     return p
 
@@ -37,7 +39,6 @@ class MarkerDetector:
     def __init__(self, board: Board) -> None:
         self.board = board
         self._detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters())
-        self._window_detector = cv2.aruco.ArucoDetector(board.aruco_dictionary(), detector_parameters(window=True))
 
     def detect(self, image: np.ndarray, near: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """Marker id → (4, 2) float corners (TL, TR, BR, BL) for the board's markers found in ``image``.
@@ -60,12 +61,11 @@ class MarkerDetector:
         x1, y1 = np.minimum(np.ceil(quad.max(axis=0) + side).astype(int) + 1, gray.shape[::-1])
         if x0 >= x1 or y0 >= y1:
             return {}
-        found = self._search(gray[y0:y1, x0:x1], (x0, y0), self._window_detector)
+        found = self._search(gray[y0:y1, x0:x1], (x0, y0))
         return {marker_id: found[marker_id]} if marker_id in found else {}
 
-    def _search(self, gray: np.ndarray, offset: tuple[int, int], detector: cv2.aruco.ArucoDetector | None = None
-                ) -> dict[int, np.ndarray]:
-        corners, ids, _ = (detector or self._detector).detectMarkers(np.ascontiguousarray(gray))
+    def _search(self, gray: np.ndarray, offset: tuple[int, int]) -> dict[int, np.ndarray]:
+        corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(gray))
         found: dict[int, np.ndarray] = {}
         if ids is None:
             return found
@@ -119,8 +119,8 @@ def estimate_board_pose(corners: dict[int, np.ndarray], board: Board, K: np.ndar
     obj = np.concatenate([np.c_[board.corners_mm(i), np.zeros(4)] for i in ids])
     img = np.concatenate([corners[i] for i in ids])
     dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
-    flag = cv2.SOLVEPNP_IPPE if len(ids) == 1 else cv2.SOLVEPNP_ITERATIVE
-    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=flag)
+    # the board is planar: IPPE's closed form (half the cost of the iterative solver), then refined
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
         return None
     if len(ids) > 1:
