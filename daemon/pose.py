@@ -76,8 +76,9 @@ class DepthPatch:
     valid: np.ndarray
     """(P,) bool: pixel p has depth (the N above, in order)."""
 
-    def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, np.ndarray, float]:
-        """Pixels, depths and valid share outside the ``exclude``-th other quads, if that leaves enough depth.
+    def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, float]:
+        """Which valid pixels (mask over ``px``) lie outside the ``exclude``-th other quads, if that leaves
+        enough depth, and the valid share of the region used.
 
         A pen buried in a pile, covered everywhere but a few pixels, keeps its whole quad instead.
         """
@@ -87,8 +88,7 @@ class DepthPatch:
             if np.count_nonzero(exclusive & self.valid) >= MIN_DEPTH_PIXELS:
                 region = exclusive
         share = float(np.count_nonzero(region & self.valid)) / max(1, int(np.count_nonzero(region)))
-        keep = region[self.valid]
-        return self.px[keep], self.depth_mm[keep], share
+        return region[self.valid], share
 
 
 def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray]) -> DepthPatch:
@@ -108,13 +108,6 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid)
-
-
-def object_depth_pixels(depth_mm: np.ndarray, quad_px: np.ndarray, exclude_px: list[np.ndarray]
-                        ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Pixels (N, 2) and valid depths (N,) inside ``quad_px`` and outside every ``exclude_px`` quad (when enough
-    depth is left), and the share of valid depth over the pixels used."""
-    return depth_patch(depth_mm, quad_px, exclude_px).select(range(len(exclude_px)))
 
 
 def median(values: np.ndarray) -> float:
@@ -181,27 +174,28 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     top, so its ray is met at that height: a part seen obliquely gets no parallax error from its own thickness.
     """
     rbox = np.asarray(rbox, dtype=np.float64)
-    px, z, share = object_depth_pixels(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
-    return _pose_from_depth(rbox, H_inv, np.linalg.inv(K), pose, px, z, share,
-                            fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
-                            min_valid_share=min_valid_share)
+    K_inv = np.linalg.inv(K)
+    patch = depth_patch(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
+    keep, share = patch.select(range(len(exclude_px)))
+    points = _board_points(patch.px[keep], patch.depth_mm[keep], K_inv, pose)
+    return _pose_from_depth(rbox, H_inv, K_inv, pose, points, share, fallback_height_mm=fallback_height_mm,
+                            part_thickness_mm=part_thickness_mm, min_valid_share=min_valid_share)
 
 
-def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, px: np.ndarray,
-                     z: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
+def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, points: np.ndarray,
+                     share: float, *, fallback_height_mm: float, part_thickness_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the object's selected depth pixels."""
+    """``metric_pose`` from the object's selected depth, back-projected into the board frame (N, 3)."""
     # the centre and two points on the long axis (for its direction), as rays in the board frame
     a = np.deg2rad(rbox[4])
     half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
     origin, dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, np.stack([rbox[:2], rbox[:2] - half,
                                                                              rbox[:2] + half])))
     centre_dir, end_dirs = dirs[:1], dirs[1:]
-    low = len(z) < MIN_DEPTH_PIXELS or share < min_valid_share
+    low = len(points) < MIN_DEPTH_PIXELS or share < min_valid_share
     if low:
         h = fallback_height_mm
     else:
-        points = _board_points(px, z, K_inv, pose)
         guess = _on_height(origin, centre_dir, median(-points[:, 2]))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
         axis = (ends[1] - ends[0])[:2] / max(np.linalg.norm((ends[1] - ends[0])[:2]), 1e-9)
@@ -224,18 +218,18 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     quads = outlines_px(H_inv, boxes)
     K_inv = np.linalg.inv(K)
     patches = [depth_patch(depth_mm, _inner_quad_px(b, H_inv), quads[:k] + quads[k + 1:]) for k, b in enumerate(boxes)]
+    points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
     rough = []
-    for p in patches:
-        px, z, _ = p.select(range(len(boxes) - 1))
-        rough.append(median(-_board_points(px, z, K_inv, pose)[:, 2]) if len(z) >= MIN_DEPTH_PIXELS
-                     else None)
+    for p, pts in zip(patches, points, strict=True):
+        keep, _ = p.select(range(len(boxes) - 1))
+        rough.append(median(-pts[keep, 2]) if np.count_nonzero(keep) >= MIN_DEPTH_PIXELS else None)
     poses = []
-    for k, (b, p) in enumerate(zip(boxes, patches, strict=True)):
+    for k, (b, p, pts) in enumerate(zip(boxes, patches, points, strict=True)):
         others = [j for j in range(len(boxes)) if j != k]
         above = [m for m, j in enumerate(others) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
-        px, z, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, px, z, share, fallback_height_mm=fallback_height_mm,
+        keep, share = p.select(above)
+        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share, fallback_height_mm=fallback_height_mm,
                                       part_thickness_mm=part_thickness_mm))
     return poses
 

@@ -29,8 +29,6 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
     gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY).astype(np.float32) if roi.ndim == 3 else roi.astype(np.float32)
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    # per pixel, |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
-    re, im, mag2 = gx * gx - gy * gy, 2.0 * gx * gy, gx * gx + gy * gy
     h, w = gray.shape
     cos_window = np.cos(np.deg2rad(2.0 * window_deg))
     for k, box in enumerate(out):
@@ -44,7 +42,9 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.fillConvexPoly(mask, np.rint((quad - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
         inside = mask.astype(bool)
-        a, b, m = re[y0:y1, x0:x1][inside], im[y0:y1, x0:x1][inside], mag2[y0:y1, x0:x1][inside]
+        ax, ay = gx[y0:y1, x0:x1][inside], gy[y0:y1, x0:x1][inside]
+        # |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
+        a, b, m = ax * ax - ay * ay, 2.0 * ax * ay, ax * ax + ay * ay
         # with y pointing down, the long edges' normal of a box at CCW angle a points at 90° − a
         normal = np.deg2rad(90.0 - box[4])
         c, s = np.cos(2.0 * normal), np.sin(2.0 * normal)
