@@ -120,19 +120,20 @@ def median(values: np.ndarray) -> float:
     return float(0.5 * (part[half - 1] + part[half]))
 
 
-def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> float:
-    """Height at s = 0 of a robust straight-line fit h(s) along the object's axis (tilted parts, one end hidden)."""
+def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, float]:
+    """Height at s = 0 and slope of a robust straight-line fit h(s) along the object's axis (tilted parts, one
+    end hidden); slope 0 where no line can be trusted (few pixels, a short span, or steeper than 35°)."""
     med = median(h_mm)
     mad = median(np.abs(h_mm - med))
     keep = np.abs(h_mm - med) <= max(3.0, 3.0 * 1.4826 * mad)
     s, h = s_mm[keep], h_mm[keep]
     if len(s) < MIN_DEPTH_PIXELS or np.ptp(s) < 15.0:
-        return median(h)
+        return median(h), 0.0
     ds = s - s.mean()
     slope = float(ds @ (h - h.mean()) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
     if abs(slope) > MAX_SLOPE:
-        return median(h)
-    return float(h.mean() - slope * s.mean())
+        return median(h), 0.0
+    return float(h.mean() - slope * s.mean()), slope
 
 
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,6 +146,11 @@ def _on_height(origin: np.ndarray, dirs: np.ndarray, h_mm: float) -> np.ndarray:
     """Intersections of board-frame rays with the plane at height h above the table (z = −h)."""
     s = (-h_mm - origin[2]) / dirs[:, 2]
     return origin + dirs * s[:, None]
+
+
+def _unit_xy(v: np.ndarray) -> np.ndarray:
+    """The board-plane direction of a vector, unit length."""
+    return v[:2] / max(float(np.linalg.norm(v[:2])), 1e-9)
 
 
 def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -193,15 +199,20 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
                                                                              rbox[:2] + half])))
     centre_dir, end_dirs = dirs[:1], dirs[1:]
     low = len(points) < MIN_DEPTH_PIXELS or share < min_valid_share
+    slope = 0.0
     if low:
         h = fallback_height_mm
     else:
         guess = _on_height(origin, centre_dir, median(-points[:, 2]))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
-        axis = (ends[1] - ends[0])[:2] / max(np.linalg.norm((ends[1] - ends[0])[:2]), 1e-9)
-        h = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
+        axis = _unit_xy(ends[1] - ends[0])
+        h, slope = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
     middle = _on_height(origin, centre_dir, h - part_thickness_mm / 2)[0]
     ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
+    if slope:  # a tilted part: each end's ray met at that end's own height, or the yaw takes the parallax
+        along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])
+        ends = np.stack([_on_height(origin, end_dirs[k:k + 1], h - part_thickness_mm / 2 + slope * along[k])[0]
+                         for k in range(2)])
     return Pose((float(middle[0]), float(middle[1]), float(h)), _yaw_deg(ends[0], ends[1]), share, low)
 
 

@@ -100,7 +100,7 @@ def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:
     s = rng.uniform(10, 60, 400)  # only one side of the centre visible
     h = 30.0 + 0.2 * s + rng.normal(0, 0.8, 400)
     h[:40] += 25.0  # an occluder's pixels
-    assert fit_height_along_axis(s, h) == pytest.approx(30.0, abs=1.0)
+    assert fit_height_along_axis(s, h)[0] == pytest.approx(30.0, abs=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +131,7 @@ def test_metric_pose_on_generated_scenes_meets_the_accuracy_budget(scenes: Path)
     assert len(errors) >= 20
     assert np.mean(errors) <= 3.0 and np.max(errors) <= 15.0
     assert np.mean(h_errors) <= 2.0
-    assert np.mean(yaw_errors) <= 1.0 and np.max(yaw_errors) < 45.0
+    assert np.mean(yaw_errors) <= 0.3 and np.max(yaw_errors) < 3.0  # tilted pens: each end at its own height
 
 
 def test_windowed_marker_search_finds_what_the_full_search_finds(scenes: Path) -> None:
