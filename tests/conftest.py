@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 from collections.abc import Callable
 from pathlib import Path
 
@@ -54,3 +55,10 @@ def require_tool() -> Callable[[str], str]:
         return str(found)
 
     return require
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the kernel picks it)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])

@@ -17,6 +17,7 @@ from tools.calibrate.geometry import (
     rigid_fit,
     rotation_angle_deg,
 )
+from tools.calibrate.report import Prompter, StepReport
 
 K = np.array([[380.0, 0.0, 320.0], [0.0, 379.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -98,3 +99,12 @@ def test_rotation_angle_and_top_down_grasp() -> None:
         np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)  # the tool z points down
         np.testing.assert_allclose(R[:, 0], [np.cos(yaw), np.sin(yaw), 0], atol=1e-12)  # tool x along the yaw
     np.testing.assert_allclose(top_down_rotvec(0.0), [np.pi, 0, 0], atol=1e-12)
+
+
+def test_a_technician_who_says_no_cancels_the_step_and_it_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("builtins.input", lambda _prompt: "n")
+    report = StepReport("table")
+    assert not Prompter(assume_yes=False).begin(report, "Clear the board.", "Ready?")
+    assert not report.ok
+    report = StepReport("table")
+    assert Prompter(assume_yes=True).begin(report, "Clear the board.", "Ready?") and report.ok

@@ -8,7 +8,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, free_port
 from pymodbus.client import ModbusTcpClient
 from test_status_http import run_chromium
 
@@ -39,10 +38,6 @@ from tools.synth.generate import generate
 MODEL = PROJECT_ROOT / "models" / "binpick-pens.int8.onnx"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, free_port
 
 from daemon.publish.config import ModbusConfig
 from daemon.states import State
@@ -32,10 +32,6 @@ UNITS = ("binpick.service", "binpick@.service")
 MAX_EXPOSURE = 3.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, free_port
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
 from daemon.calibration import RobotTransform
@@ -51,11 +51,6 @@ class Cycle:
     message: str = ""
 
 
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

@@ -6,8 +6,9 @@ from __future__ import annotations
 import threading
 import time
 
+from conftest import free_port
 from pymodbus.client import ModbusTcpClient
-from test_modbus import UNIT, Cycle, Tgt, free_port
+from test_modbus import UNIT, Cycle, Tgt
 
 from daemon.publish import registers as reg
 from daemon.publish.config import ModbusConfig

@@ -24,23 +24,12 @@ from tqdm import tqdm
 from daemon.camera import Camera, CameraError, make_camera
 from daemon.config import Config, ConfigError, load_config
 from daemon.recording import CameraInfo, RecordingInfo, RecordingWriter
-from tools.cli import int_at_least
+from tools.cli import int_at_least, positive_float
 
 SOURCES = {"replay": "replay", "oak": "oak-d", "realsense": "realsense-d455"}
 """``recording.json`` ``source`` for each camera backend."""
 READ_TIMEOUT_S = 5.0
 """How long to wait for a frame (a starting OAK takes a second or two) before calling the camera lost."""
-
-
-def _positive_float(text: str) -> float:
-    """An argparse ``type``: a number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +40,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output recording (new or empty folder)")
     parser.add_argument("--frames", type=int_at_least(1), metavar="N",
                         help="stop after N frames (default: at the end of a replay, or on Ctrl-C)")
-    parser.add_argument("--fps", type=_positive_float, metavar="F",
+    parser.add_argument("--fps", type=positive_float, metavar="F",
                         help="record at most F frames per second (default: every frame the camera delivers)")
 
 

@@ -20,9 +20,9 @@ STEADY_SHARE = 0.25
 def run(cell: Cell, prompt: Prompter, *, frames: int) -> StepReport:
     """Average the marker centres, check they were steady, store."""
     report = StepReport("baseline", next_step="binpick calibrate robot")
-    prompt.say("Camera and board must now be in their final, fastened position; keep the markers uncovered.")
-    if not prompt.confirm("Record the marker baseline?"):
-        report.check("started", False, "cancelled by the technician")
+    if not prompt.begin(
+            report, "Camera and board must now be in their final, fastened position; keep the markers uncovered.",
+            "Record the marker baseline?"):
         return report
     detector = MarkerDetector(cell.board)
     images = cell.read_frames(frames)

@@ -19,7 +19,7 @@ from daemon.config import ConfigError
 from daemon.recording import RecordingError
 from tools.calibrate.report import Prompter, StepReport
 from tools.calibrate.source import Cell, StepError, open_cell
-from tools.cli import int_at_least
+from tools.cli import int_at_least, positive_float
 
 STEPS = {
     "markers": "detect the markers: IDs, sharpness, reprojection, spacing and size from depth; annotated picture",
@@ -30,16 +30,6 @@ STEPS = {
     "repeatability": "N frames of a static scene → spread of each object's pose (mm, degrees)",
 }
 DEFAULT_FRAMES = {"markers": 5, "table": 10, "baseline": 10, "robot": 1, "verify": 1, "repeatability": 20}
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -59,24 +49,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
         if name == "markers":
             p.add_argument("--picture", type=Path, default=Path("calibrate-markers.png"), metavar="PNG",
                            help="annotated picture (default calibrate-markers.png)")
-            p.add_argument("--spacing-tolerance-mm", type=_positive, default=10.0, metavar="MM",
+            p.add_argument("--spacing-tolerance-mm", type=positive_float, default=10.0, metavar="MM",
                            help="largest allowed |measured − configured| centre distance (default 10)")
-            p.add_argument("--size-tolerance-mm", type=_positive, default=3.0, metavar="MM",
+            p.add_argument("--size-tolerance-mm", type=positive_float, default=3.0, metavar="MM",
                            help="largest allowed |measured − configured| marker side (default 3)")
         if name == "robot":
             p.add_argument("--robot-host", metavar="HOST", help="robot controller address (default [rtde] host)")
             p.add_argument("--points", type=Path, metavar="JSON",
                            help='typed points instead of the robot: {"marker 0": [x, y, z], ...} base mm')
-            p.add_argument("--max-residual-mm", type=_positive, default=2.0, metavar="MM",
+            p.add_argument("--max-residual-mm", type=positive_float, default=2.0, metavar="MM",
                            help="refuse a fit with a point farther than this from it (default 2)")
         if name == "verify":
             p.add_argument("--read-tcp", action="store_true",
                            help="after the touch test, read the TCP over RTDE and report its distance to the pick")
             p.add_argument("--robot-host", metavar="HOST", help="robot controller address (default [rtde] host)")
         if name == "repeatability":
-            p.add_argument("--max-spread-mm", type=_positive, default=3.0, metavar="MM",
+            p.add_argument("--max-spread-mm", type=positive_float, default=3.0, metavar="MM",
                            help="largest allowed position spread (RMS about the mean) of an object (default 3)")
-            p.add_argument("--max-spread-deg", type=_positive, default=2.0, metavar="DEG",
+            p.add_argument("--max-spread-deg", type=positive_float, default=2.0, metavar="DEG",
                            help="largest allowed yaw spread of an object (default 2)")
 
 

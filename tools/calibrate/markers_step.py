@@ -29,10 +29,10 @@ def run(cell: Cell, prompt: Prompter, *, frames: int, picture: Path, spacing_tol
         size_tol_mm: float) -> StepReport:
     """Survey ``frames`` frames, check them, save the annotated picture."""
     report = StepReport("markers", next_step="binpick calibrate table")
-    prompt.say("Make the whole board visible to the camera: all four markers, nothing on them, the lights as in "
-               "production.")
-    if not prompt.confirm("Ready to look at the markers?"):
-        report.check("started", False, "cancelled by the technician")
+    if not prompt.begin(
+            report, "Make the whole board visible to the camera: all four markers, nothing on them, the lights as "
+                    "in production.",
+            "Ready to look at the markers?"):
         return report
     detector = MarkerDetector(cell.board)
     images = cell.read_frames(frames)

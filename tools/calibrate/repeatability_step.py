@@ -26,9 +26,9 @@ def _yaw_spread(yaws: np.ndarray) -> float:
 def run(cell: Cell, prompt: Prompter, *, frames: int, max_spread_mm: float, max_spread_deg: float) -> StepReport:
     """Detect over ``frames`` frames, track each object by position, report its spread."""
     report = StepReport("repeatability", next_step="binpick run --config FILE (first pick at reduced speed)")
-    prompt.say("Put a few parts in the bin and touch nothing while the frames are taken.")
-    if not prompt.confirm(f"Take {frames} frames?"):
-        report.check("started", False, "cancelled by the technician")
+    if not prompt.begin(
+            report, "Put a few parts in the bin and touch nothing while the frames are taken.",
+            f"Take {frames} frames?"):
         return report
     path = cell.calibration_path
     per = perception(cell, load_or_new_calibration(path) if path is not None else None)

@@ -77,6 +77,14 @@ class Prompter:
             return False
         return answer in ("", "y", "yes")
 
+    def begin(self, report: StepReport, instructions: str, question: str) -> bool:
+        """Tell the technician what to prepare and ask to go on; a no is recorded as a failed start."""
+        self.say(instructions)
+        if self.confirm(question):
+            return True
+        report.check("started", False, "cancelled by the technician")
+        return False
+
     def ask(self, question: str) -> str:
         """A free-text answer ("" with ``assume_yes`` or at the end of input)."""
         if self.assume_yes:

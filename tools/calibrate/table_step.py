@@ -24,9 +24,9 @@ MAX_POSE_DISAGREEMENT = 0.02
 def run(cell: Cell, prompt: Prompter, *, frames: int) -> StepReport:
     """Fit the plane in each frame, average, check, store."""
     report = StepReport("table", next_step="binpick calibrate baseline")
-    prompt.say("Clear the board around every marker (no parts, tools or hands within a marker's width of it).")
-    if not prompt.confirm("Ready to measure the table?"):
-        report.check("started", False, "cancelled by the technician")
+    if not prompt.begin(
+            report, "Clear the board around every marker (no parts, tools or hands within a marker's width of it).",
+            "Ready to measure the table?"):
         return report
     detector = MarkerDetector(cell.board)
     surveys = [survey(f, detector) for f in cell.read_frames(frames)]

@@ -26,9 +26,9 @@ def run(cell: Cell, prompt: Prompter, *, frames: int, read_tcp: bool, host: str 
     """Detect the parts, print their poses in both frames and the predicted TCP pose, run the touch test."""
     report = StepReport("verify", next_step="binpick calibrate repeatability")
     cal = load_calibration(cell.require_calibration_path())
-    prompt.say("Place a part in the bin (alone for the first test), keep the arm out of the camera's view.")
-    if not prompt.confirm("Ready to detect it?"):
-        report.check("started", False, "cancelled by the technician")
+    if not prompt.begin(
+            report, "Place a part in the bin (alone for the first test), keep the arm out of the camera's view.",
+            "Ready to detect it?"):
         return report
     per = perception(cell, cal)
     parts, located, check = [], False, None
