@@ -12,7 +12,7 @@ import pytest
 
 from daemon.detect.detector import Detector
 from daemon.detect.encoding import VARIANCES, encode
-from daemon.detect.model_card import ModelError, card_path
+from daemon.detect.model_card import ModelError, card_path, load_card
 from daemon.detect.postprocess import postprocess
 from daemon.detect.priors import PriorConfig, make_priors, match_priors
 from tools.synth.generate import generate
@@ -150,6 +150,7 @@ def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path],
     assert set(report) >= {"frames", "objects", "difficult", "detections", "ap11", "ap11_polygon_iou50", "pose",
                            "model", "pose_method"}
     assert report["frames"] == 12 and report["pose_method"] == "metric"
+    assert report["score_threshold"] == 0.2 and report["nms_iou"] == load_card(card_path(tiny["int8"])).nms_iou
     assert sorted(report["ap11"]) == [f"0.{i}" for i in range(1, 10)]
     assert (plots / "pr_curves.png").is_file() and len(list(plots.glob("detections_*.png"))) == 2
     card = json.loads(card_path(tiny["int8"]).read_text())

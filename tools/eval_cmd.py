@@ -36,6 +36,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-threshold", type=float, default=0.05,
                         help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
                              "daemon uses the card's operating threshold)")
+    parser.add_argument("--nms-iou", type=float, help="rotated-NMS IoU threshold (default: the model card's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
 
@@ -103,7 +104,8 @@ def main(args: argparse.Namespace) -> int:
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
     try:
-        detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold)
+        detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold,
+                            nms_iou=args.nms_iou)
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         if is_recording:
             frames, timings = _recording_frames(args, detector, plots)
@@ -115,6 +117,7 @@ def main(args: argparse.Namespace) -> int:
     evaluation = evaluate(frames)
     report = build_report(evaluation, model=str(args.model), pose_method=args.pose_method if is_recording else "none")
     report["score_threshold"] = detector.score_threshold
+    report["nms_iou"] = detector.nms_iou
     if timings:
         report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
     write_report(args.json, report)
