@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
+import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -62,3 +65,13 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+def sigterm(proc: subprocess.Popen[str], timeout_s: float = 10.0) -> tuple[int, float, str]:
+    """Stop a daemon subprocess as systemd does: its exit code, how long it took (s) and its stderr."""
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    code = proc.wait(timeout=timeout_s)
+    stopped_in = time.monotonic() - t0
+    _, err = proc.communicate()
+    return code, stopped_in, err or ""

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, free_port
+from conftest import PROJECT_ROOT, free_port, sigterm
 from pymodbus.client import ModbusTcpClient
 from test_status_http import run_chromium
 
@@ -105,11 +105,7 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
             page["png"] = folder / "status.png"
             run_chromium(chromium, folder, f"http://127.0.0.1:{port}/", f"--screenshot={page['png']}")
     finally:
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=10)
-        stopped_in = time.monotonic() - t0
-        _, err = proc.communicate()
+        code, stopped_in, err = sigterm(proc)
     truth = [o for f in Recording(scene) for o in f.objects if not o.difficult]
     pairs = []
     for t in targets:  # type: ignore[union-attr]
@@ -285,11 +281,7 @@ def test_the_demo_config_runs_serves_modbus_and_stops_cleanly(require_tool: Call
             seq = int(next(ln for ln in out.splitlines() if ln.strip().startswith("[13]:")).split(":")[1].split()[0])
         assert seq != 0
     finally:
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=10)
-        stopped_in = time.monotonic() - t0
-        proc.communicate()
+        code, stopped_in, _ = sigterm(proc)
     assert code == 0 and stopped_in <= 2.0
 
 

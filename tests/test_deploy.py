@@ -9,7 +9,6 @@ import json
 import os
 import re
 import shlex
-import signal
 import socket
 import subprocess
 import sys
@@ -20,7 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import PROJECT_ROOT, free_port
+from conftest import PROJECT_ROOT, free_port, sigterm
 
 from daemon.publish.config import ModbusConfig
 from daemon.states import State
@@ -152,11 +151,7 @@ def test_installed_binpick_runs_the_installed_demo_to_ready_and_stops_on_sigterm
                                 env={**env, "BINPICK_STATUS_PORT": str(status_port)})
         assert health.returncode == 0, health.stdout + health.stderr
     finally:
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=15)
-        stopped_in = time.monotonic() - t0
-        _, err = proc.communicate()
+        code, stopped_in, err = sigterm(proc, 15.0)
         listener.setblocking(False)
         try:
             while True:
