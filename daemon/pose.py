@@ -25,6 +25,16 @@ MAX_SLOPE = float(np.tan(np.deg2rad(35.0)))
 """A fitted tilt steeper than this is a fit across two parts, not one part: the median is used instead."""
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
+STRIP_LENGTH, STRIP_WIDTH = 1.5, 0.5
+"""The strip along the box's axis (shares of its length and width) whose depth shows where the part ends."""
+END_SEARCH_MM = 20.0
+"""How far on either side of each box end the part's end is looked for in the depth."""
+END_LENGTH_TOLERANCE_MM = 12.0
+"""Ends found in the depth are used only if their distance is the box's length within this (else the split
+found was the edge of something else)."""
+MIN_END_SAMPLES = 3
+COVER_CHECK_MM = 8.0
+"""An end is covered when samples higher than the part lie beyond this far inside it."""
 
 
 @dataclass(frozen=True)
@@ -136,6 +146,46 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     return float(h.mean() - slope * s.mean()), slope
 
 
+def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> float | None:
+    """Where the part ends near ``expected_mm`` (> 0) along its axis, from depth samples at axis positions
+    ``s_mm`` with heights ``dh_mm`` relative to the part's fitted top; None if the end is not seen.
+
+    Samples within half a thickness of the top are on the part, those lower are past its end. The end is the
+    split that leaves the most samples on the right side of it (at least 85 %, at least three on each side). An
+    end covered by a higher object (samples above the top) is not seen. The split is met in board millimetres,
+    so a part's end face, seen obliquely, lies at the end and not beyond it.
+    """
+    near = np.abs(s_mm - expected_mm) < END_SEARCH_MM
+    s, dh = s_mm[near], dh_mm[near]
+    above = dh > thickness_mm / 2
+    if np.count_nonzero(above & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
+        return None
+    order = np.argsort(s)
+    s, on, below = s[order], (np.abs(dh) <= thickness_mm / 2)[order], (dh < -thickness_mm / 2)[order]
+    # right[k]: samples correctly placed by a split after the first k (on before, below after)
+    right = np.concatenate([[0], np.cumsum(on)]) + np.concatenate([np.cumsum(below[::-1])[::-1], [0]])
+    k = int(np.argmax(right))
+    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[k] < 0.85 * len(s):
+        return None
+    return float(0.5 * (s[k - 1] + s[k]))
+
+
+def centre_from_ends(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, length_mm: float) -> float | None:
+    """Axis offset of the part's middle from s = 0, where both its ends show in the depth (samples as in
+    :func:`find_end`, ends expected at ±``length_mm`` / 2); None unless both are seen at about that distance.
+
+    The network places a box's centre along a long part to about 1.5 px (2.7 mm); a part's ends in the depth
+    fix it to about a millimetre where they are in the open.
+    """
+    if thickness_mm <= 0 or len(s_mm) == 0:
+        return None
+    plus = find_end(s_mm, dh_mm, thickness_mm, length_mm / 2)
+    minus = find_end(-s_mm, dh_mm, thickness_mm, length_mm / 2)
+    if plus is None or minus is None or abs(plus + minus - length_mm) > END_LENGTH_TOLERANCE_MM:
+        return None
+    return 0.5 * (plus - minus)
+
+
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre and ray directions (N, 3) of pixels, in the board frame (z into the table)."""
     dirs_cam = _homogeneous(px) @ K_inv.T
@@ -184,14 +234,27 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     patch = depth_patch(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
     keep, share = patch.select(range(len(exclude_px)))
     points = _board_points(patch.px[keep], patch.depth_mm[keep], K_inv, pose)
-    return _pose_from_depth(rbox, H_inv, K_inv, pose, points, share, fallback_height_mm=fallback_height_mm,
-                            part_thickness_mm=part_thickness_mm, min_valid_share=min_valid_share)
+    return _pose_from_depth(rbox, H_inv, K_inv, pose, points, share, _strip_points(rbox, H_inv, depth_mm, K_inv, pose),
+                            fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
+                            min_valid_share=min_valid_share)
+
+
+def _strip_points(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K_inv: np.ndarray, pose: BoardPose
+                  ) -> np.ndarray:
+    """Depth along the box's axis, past both its ends (:data:`STRIP_LENGTH`), in the board frame (N, 3)."""
+    strip = np.asarray(rbox, dtype=np.float64).copy()
+    strip[2] *= STRIP_LENGTH
+    strip[3] *= STRIP_WIDTH
+    patch = depth_patch(depth_mm, roi_to_image(H_inv, rbox_to_corners(strip)), [])
+    return _board_points(patch.px, patch.depth_mm, K_inv, pose)
 
 
 def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, points: np.ndarray,
-                     share: float, *, fallback_height_mm: float, part_thickness_mm: float,
+                     share: float, strip: np.ndarray, *, fallback_height_mm: float, part_thickness_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the object's selected depth, back-projected into the board frame (N, 3)."""
+    """``metric_pose`` from the object's selected depth and its axis strip (:func:`_strip_points`), both
+    back-projected into the board frame (N, 3): the box's rays met at the part's height, its middle moved
+    along the axis to halfway between the part's ends where the depth shows both."""
     # the centre and two points on the long axis (for its direction), as rays in the board frame
     a = np.deg2rad(rbox[4])
     half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
@@ -209,6 +272,15 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
         h, slope = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
     middle = _on_height(origin, centre_dir, h - part_thickness_mm / 2)[0]
     ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
+    if not low:
+        axis = _unit_xy(ends[1] - ends[0])
+        s0 = float((middle[:2] - guess[:2]) @ axis)  # the fit's s is measured from guess
+        s = (strip[:, :2] - guess[:2]) @ axis
+        offset = centre_from_ends(s - s0, -strip[:, 2] - (h + slope * s), part_thickness_mm,
+                                  float(np.linalg.norm((ends[1] - ends[0])[:2])))
+        if offset is not None:
+            middle = middle + offset * np.append(axis, 0.0)
+            h += slope * offset
     if slope:  # a tilted part: each end's ray met at that end's own height, or the yaw takes the parallax
         along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])
         ends = np.stack([_on_height(origin, end_dirs[k:k + 1], h - part_thickness_mm / 2 + slope * along[k])[0]
@@ -240,8 +312,9 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m, j in enumerate(others) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share, fallback_height_mm=fallback_height_mm,
-                                      part_thickness_mm=part_thickness_mm))
+        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share,
+                                      _strip_points(b, H_inv, depth_mm, K_inv, pose),
+                                      fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm))
     return poses
 
 

@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
-from daemon.pose import camera_height_mm, fit_height_along_axis, metric_pose, metric_poses, outlines_px, paper_pose
+from daemon.pose import (
+    camera_height_mm,
+    centre_from_ends,
+    fit_height_along_axis,
+    metric_pose,
+    metric_poses,
+    outlines_px,
+    paper_pose,
+)
 from daemon.recording import Recording
 from tools.synth.generate import generate
 
@@ -101,6 +109,58 @@ def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:
     h = 30.0 + 0.2 * s + rng.normal(0, 0.8, 400)
     h[:40] += 25.0  # an occluder's pixels
     assert fit_height_along_axis(s, h)[0] == pytest.approx(30.0, abs=1.0)
+
+
+def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth samples along an axis: heights 0 (± noise) on a part between ``ends``, ``beyond`` past each end."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(-100.0, 100.0, 1500)
+    dh = rng.normal(0.0, 1.0, len(s))
+    dh[s < ends[0]] += beyond[0]
+    dh[s > ends[1]] += beyond[1]
+    return s, dh
+
+
+def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
+    s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))  # lying on the table: 15 mm steps at both ends
+    assert centre_from_ends(s, dh, 15.0, 140.0) == pytest.approx(4.0, abs=0.5)
+    s, dh = _profile((-63.0, 71.0), (-15.0, -10.0))  # one end over a lower pen
+    assert centre_from_ends(s, dh, 15.0, 134.0) == pytest.approx(4.0, abs=0.5)
+
+
+@pytest.mark.parametrize(("ends", "beyond", "length", "why"), [
+    ((-63.0, 71.0), (-15.0, 20.0), 134.0, "one end under a higher part"),
+    ((-63.0, 71.0), (-15.0, 0.0), 134.0, "one end against a part of the same height"),
+    ((-45.0, 45.0), (-15.0, -15.0), 134.0, "ends much nearer than the box is long"),
+    ((-63.0, 71.0), (-15.0, -15.0), 0.0, "no thickness known"),
+])
+def test_no_middle_from_ends_unless_both_are_seen_where_expected(ends: tuple[float, float],
+                                                                 beyond: tuple[float, float], length: float,
+                                                                 why: str) -> None:
+    s, dh = _profile(ends, beyond)
+    assert centre_from_ends(s, dh, 0.0 if why == "no thickness known" else 15.0, length) is None, why
+
+
+def test_a_box_off_along_the_part_is_moved_to_the_part_ends_seen_in_depth() -> None:
+    """A pen of 20 mm at the board centre; the box is 3 px (5.5 mm) off along it. The depth puts it back, unless
+    a higher part covers one end."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    pen = np.array([150.0, 150.0, 70.0, 18.0, 0.0])
+    depth = _flat_depth(pose, 0.0)
+    mask = np.zeros(depth.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, pen[None] * [1, 1, 780 / 800, 780 / 800, 1])[0] * 16
+                                     ).astype(np.int32), 1, cv2.LINE_8, shift=4)  # its top, seen from 780 mm
+    depth[mask > 0] = pose.t[2] - 20.0
+    box = pen + np.array([3.0, 0, 0, 0, 0])
+    p = metric_pose(box, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0)
+    assert p.position_mm == pytest.approx((275.0, 275.0, 20.0), abs=0.6)
+    covered = depth.copy()
+    cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, np.array([[185.0, 150.0, 40.0, 40.0, 0.0]]))[0]
+                                     ).astype(np.int32), 2)
+    covered[mask == 2] = pose.t[2] - 40.0
+    p = metric_pose(box, H_inv, covered, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0)
+    assert p.position_mm[0] == pytest.approx(275.0 + 3 * 550 / 300, abs=0.6)  # the box's own centre
 
 
 @pytest.fixture(scope="module")
