@@ -1,10 +1,12 @@
 """Angle refinement of detected boxes from the image edges: the long edges of a part fix its axis more finely
-than the network's tan-offset regression does (mean error 2.4° → 1.3° on the validation set).
+than the network's tan-offset regression does (shipped model, second validation set: mean yaw error of the
+poses 1.60° → 1.48°).
 
 In each box (slightly widened, to include its edges) the image gradients whose direction is within a window
 of the box's edge normal are averaged as doubled angles, weighted by squared magnitude; the box's angle
 becomes perpendicular to that mean normal. Caps, print and the neighbours' edges across the axis fall outside
-the window.
+the window. The gradients are Scharr's: Sobel's 3×3 orientations lean toward the pixel axes, which biased the
+angles of generated pens by up to ±0.4° depending on their direction (error from the true boxes 0.64° → 0.55°).
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from daemon.geometry.rbox import rbox_to_corners
 
 WINDOW_DEG = 20.0
 WIDEN = 1.1
-MIN_WEIGHT = 1e3
-"""Below this summed squared gradient (a blank region) the network's angle is kept."""
+MIN_WEIGHT = 1.6e4
+"""Below this summed squared Scharr gradient (a blank region) the network's angle is kept."""
 
 
 def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WINDOW_DEG, widen: float = WIDEN
@@ -27,8 +29,8 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
     if not len(out):
         return out
     gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY).astype(np.float32) if roi.ndim == 3 else roi.astype(np.float32)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    gx = cv2.Scharr(gray, cv2.CV_32F, 1, 0)
+    gy = cv2.Scharr(gray, cv2.CV_32F, 0, 1)
     h, w = gray.shape
     cos_window = np.cos(np.deg2rad(2.0 * window_deg))
     for k, box in enumerate(out):
