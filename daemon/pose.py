@@ -75,7 +75,8 @@ def _quad_mask(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarra
 
 @dataclass(frozen=True)
 class DepthPatch:
-    """The depth over one object's quad: its valid pixels and, per other quad, which of them it covers."""
+    """The depth over one object's axis strip: its valid pixels, which of them lie in the inner quad whose depth
+    measures the object, and, per other quad, which of them it covers."""
 
     px: np.ndarray
     """Pixels (N, 2) with valid depth."""
@@ -85,29 +86,34 @@ class DepthPatch:
     """(M, P) bool: other quad m covers the object's pixel p (all P pixels of the quad, valid or not)."""
     valid: np.ndarray
     """(P,) bool: pixel p has depth (the N above, in order)."""
+    inner: np.ndarray
+    """(P,) bool: pixel p lies in the inner quad."""
 
     def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, float]:
-        """Which valid pixels (mask over ``px``) lie outside the ``exclude``-th other quads, if that leaves
-        enough depth, and the valid share of the region used.
+        """Which valid inner pixels (mask over ``px``) lie outside the ``exclude``-th other quads, if that
+        leaves enough depth, and the valid share of the region used.
 
-        A pen buried in a pile, covered everywhere but a few pixels, keeps its whole quad instead.
+        A pen buried in a pile, covered everywhere but a few pixels, keeps its whole inner quad instead.
         """
-        region = np.ones(len(self.valid), bool)
+        region = self.inner
         if len(exclude):
-            exclusive = ~self.covered[list(exclude)].any(axis=0)
+            exclusive = self.inner & ~self.covered[list(exclude)].any(axis=0)
             if np.count_nonzero(exclusive & self.valid) >= MIN_DEPTH_PIXELS:
                 region = exclusive
         share = float(np.count_nonzero(region & self.valid)) / max(1, int(np.count_nonzero(region)))
         return region[self.valid], share
 
 
-def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray]) -> DepthPatch:
-    """The depth pixels inside ``quad_px`` and their coverage by each of ``others_px`` (image quads)."""
+def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray],
+                inner_px: np.ndarray | None = None) -> DepthPatch:
+    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (default: all), and their
+    coverage by each of ``others_px`` (image quads)."""
     h, w = depth_mm.shape
     x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
     if x0 >= x1 or y0 >= y1:
-        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), np.zeros(0, bool))
+        none = np.zeros(0, bool)
+        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
     box = (int(x0), int(y0), int(x1), int(y1))
     ys, xs = np.nonzero(_quad_mask(quad_px, box))
     values = depth_mm[y0:y1, x0:x1][ys, xs]
@@ -115,9 +121,10 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     for m, q in enumerate(others_px):
         if q[:, 0].max() >= x0 and q[:, 0].min() < x1 and q[:, 1].max() >= y0 and q[:, 1].min() < y1:
             covered[m] = _quad_mask(q, box)[ys, xs]
+    inner = np.ones(len(ys), bool) if inner_px is None else _quad_mask(inner_px, box)[ys, xs]
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
-    return DepthPatch(px, values[valid].astype(np.float64), covered, valid)
+    return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
 
 
 def median(values: np.ndarray) -> float:
@@ -157,13 +164,14 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     """
     near = np.abs(s_mm - expected_mm) < END_SEARCH_MM
     s, dh = s_mm[near], dh_mm[near]
-    above = dh > thickness_mm / 2
-    if np.count_nonzero(above & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
+    if np.count_nonzero((dh > thickness_mm / 2) & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
         return None
     order = np.argsort(s)
-    s, on, below = s[order], (np.abs(dh) <= thickness_mm / 2)[order], (dh < -thickness_mm / 2)[order]
-    # right[k]: samples correctly placed by a split after the first k (on before, below after)
-    right = np.concatenate([[0], np.cumsum(on)]) + np.concatenate([np.cumsum(below[::-1])[::-1], [0]])
+    s, dh = s[order], dh[order]
+    below = dh < -thickness_mm / 2
+    on = ~below & (dh <= thickness_mm / 2)
+    # right[k]: samples a split after the first k places correctly, the 'on' ones before it and the lower after
+    right = np.concatenate([[0], np.cumsum(on.astype(np.int64) - below)]) + np.count_nonzero(below)
     k = int(np.argmax(right))
     if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[k] < 0.85 * len(s):
         return None
@@ -207,12 +215,18 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0]))) % 180.0
 
 
-def _inner_quad_px(rbox: np.ndarray, H_inv: np.ndarray) -> np.ndarray:
-    """The image quad of the box's inner part, whose depth is used."""
-    inner = np.asarray(rbox, dtype=np.float64).copy()
-    inner[2] *= INNER_LENGTH
-    inner[3] *= INNER_WIDTH
-    return roi_to_image(H_inv, rbox_to_corners(inner))
+def _scaled_quad_px(rbox: np.ndarray, H_inv: np.ndarray, length: float, width: float) -> np.ndarray:
+    """The image quad of the box with its length and width scaled."""
+    scaled = np.asarray(rbox, dtype=np.float64).copy()
+    scaled[2] *= length
+    scaled[3] *= width
+    return roi_to_image(H_inv, rbox_to_corners(scaled))
+
+
+def _patch(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[np.ndarray]) -> DepthPatch:
+    """The box's depth patch: its axis strip past both ends, whose inner quad measures the height."""
+    return depth_patch(depth_mm, _scaled_quad_px(rbox, H_inv, STRIP_LENGTH, STRIP_WIDTH), others_px,
+                       _scaled_quad_px(rbox, H_inv, INNER_LENGTH, INNER_WIDTH))
 
 
 def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardPose) -> np.ndarray:
@@ -231,28 +245,18 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     """
     rbox = np.asarray(rbox, dtype=np.float64)
     K_inv = np.linalg.inv(K)
-    patch = depth_patch(depth_mm, _inner_quad_px(rbox, H_inv), list(exclude_px))
+    patch = _patch(rbox, H_inv, depth_mm, list(exclude_px))
     keep, share = patch.select(range(len(exclude_px)))
-    points = _board_points(patch.px[keep], patch.depth_mm[keep], K_inv, pose)
-    return _pose_from_depth(rbox, H_inv, K_inv, pose, points, share, _strip_points(rbox, H_inv, depth_mm, K_inv, pose),
+    strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
+    return _pose_from_depth(rbox, H_inv, K_inv, pose, strip[keep], share, strip,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                             min_valid_share=min_valid_share)
-
-
-def _strip_points(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K_inv: np.ndarray, pose: BoardPose
-                  ) -> np.ndarray:
-    """Depth along the box's axis, past both its ends (:data:`STRIP_LENGTH`), in the board frame (N, 3)."""
-    strip = np.asarray(rbox, dtype=np.float64).copy()
-    strip[2] *= STRIP_LENGTH
-    strip[3] *= STRIP_WIDTH
-    patch = depth_patch(depth_mm, roi_to_image(H_inv, rbox_to_corners(strip)), [])
-    return _board_points(patch.px, patch.depth_mm, K_inv, pose)
 
 
 def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, points: np.ndarray,
                      share: float, strip: np.ndarray, *, fallback_height_mm: float, part_thickness_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the object's selected depth and its axis strip (:func:`_strip_points`), both
+    """``metric_pose`` from the object's selected depth and its whole axis strip (:func:`_patch`), both
     back-projected into the board frame (N, 3): the box's rays met at the part's height, its middle moved
     along the axis to halfway between the part's ends where the depth shows both."""
     # the centre and two points on the long axis (for its direction), as rays in the board frame
@@ -300,7 +304,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     quads = outlines_px(H_inv, boxes)
     K_inv = np.linalg.inv(K)
-    patches = [depth_patch(depth_mm, _inner_quad_px(b, H_inv), quads[:k] + quads[k + 1:]) for k, b in enumerate(boxes)]
+    patches = [_patch(b, H_inv, depth_mm, quads[:k] + quads[k + 1:]) for k, b in enumerate(boxes)]
     points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
     rough = []
     for p, pts in zip(patches, points, strict=True):
@@ -312,8 +316,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m, j in enumerate(others) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share,
-                                      _strip_points(b, H_inv, depth_mm, K_inv, pose),
+        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share, pts,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm))
     return poses
 
