@@ -205,3 +205,21 @@ def test_windowed_marker_search_finds_what_the_full_search_finds(scenes: Path) -
         assert max(float(np.abs(full[k] - windowed[k]).max()) for k in full) < 0.6
         moved = {k: v + 200.0 for k, v in full.items()}  # stale hints: falls back to the whole image
         assert set(detector.detect(f.color, near=moved)) == set(full)
+
+
+def test_boxes_off_along_the_pens_are_put_back_by_the_depth_on_generated_scenes(scenes: Path) -> None:
+    """Ground-truth boxes moved 3 px (5.5 mm) along their pens: where the pens lie in the open, their ends in the
+    depth put the pick point back."""
+    rec = Recording(scenes)
+    errors = []
+    for f in rec:
+        view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
+        boxes = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
+        a = np.deg2rad(boxes[:, 4])
+        boxes[:, :2] += 3.0 * np.c_[np.cos(a), -np.sin(a)]
+        poses = metric_poses(boxes, np.linalg.inv(view.H), f.depth, f.K, view.pose, fallback_height_mm=20.0,
+                             part_thickness_mm=15.0)
+        errors += [np.linalg.norm(np.subtract(p.position_mm, o.position_mm))
+                   for o, p in zip(f.objects, poses, strict=True) if o.visible_fraction > 0.95]
+    assert len(errors) >= 15
+    assert np.median(errors) <= 2.0  # the boxes alone: 5.5 mm
