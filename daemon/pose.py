@@ -83,7 +83,8 @@ class DepthPatch:
     depth_mm: np.ndarray
     """Their depths (N,)."""
     covered: np.ndarray
-    """(M, P) bool: other quad m covers the object's pixel p (all P pixels of the quad, valid or not)."""
+    """(M, P) bool: other quad m covers the object's pixel p (all P pixels, valid or not; False outside the inner
+    quad, where coverage is not needed)."""
     valid: np.ndarray
     """(P,) bool: pixel p has depth (the N above, in order)."""
     inner: np.ndarray
@@ -104,6 +105,13 @@ class DepthPatch:
         return region[self.valid], share
 
 
+def _meets(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> bool:
+    """Whether the quad's bounding box meets ``box`` = (x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = box
+    return bool(quad_px[:, 0].max() >= x0 and quad_px[:, 0].min() < x1 and quad_px[:, 1].max() >= y0
+                and quad_px[:, 1].min() < y1)
+
+
 def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray],
                 inner_px: np.ndarray | None = None) -> DepthPatch:
     """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (default: all), and their
@@ -117,11 +125,16 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     box = (int(x0), int(y0), int(x1), int(y1))
     ys, xs = np.nonzero(_quad_mask(quad_px, box))
     values = depth_mm[y0:y1, x0:x1][ys, xs]
-    covered = np.zeros((len(others_px), len(ys)), bool)
-    for m, q in enumerate(others_px):
-        if q[:, 0].max() >= x0 and q[:, 0].min() < x1 and q[:, 1].max() >= y0 and q[:, 1].min() < y1:
-            covered[m] = _quad_mask(q, box)[ys, xs]
     inner = np.ones(len(ys), bool) if inner_px is None else _quad_mask(inner_px, box)[ys, xs]
+    # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
+    covered = np.zeros((len(others_px), len(ys)), bool)
+    at = np.flatnonzero(inner)
+    if len(others_px) and len(at):
+        iy, ix = ys[at] + y0, xs[at] + x0
+        ibox = (int(ix.min()), int(iy.min()), int(ix.max()) + 1, int(iy.max()) + 1)
+        for m, q in enumerate(others_px):
+            if _meets(q, ibox):
+                covered[m, at] = _quad_mask(q, ibox)[iy - ibox[1], ix - ibox[0]]
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
