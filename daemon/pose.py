@@ -61,8 +61,13 @@ def roi_to_image(H_inv: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def outlines_px(H_inv: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
     """Each ROI box's corners (4, 2) in camera pixels, one homography product for all of them."""
-    corners = rbox_to_corners(np.asarray(boxes, dtype=np.float64).reshape(-1, 5))
-    return list(roi_to_image(H_inv, corners.reshape(-1, 2)).reshape(-1, 4, 2))
+    return list(_scaled_quads_px(H_inv, boxes, 1.0, 1.0))
+
+
+def _scaled_quads_px(H_inv: np.ndarray, boxes: np.ndarray, length: float, width: float) -> np.ndarray:
+    """Image quads (N, 4, 2) of the ROI boxes with their lengths and widths scaled."""
+    scaled = np.asarray(boxes, dtype=np.float64).reshape(-1, 5) * (1.0, 1.0, length, width, 1.0)
+    return roi_to_image(H_inv, rbox_to_corners(scaled).reshape(-1, 2)).reshape(-1, 4, 2)
 
 
 def _quad_mask(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
@@ -130,11 +135,12 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     covered = np.zeros((len(others_px), len(ys)), bool)
     at = np.flatnonzero(inner)
     if len(others_px) and len(at):
-        iy, ix = ys[at] + y0, xs[at] + x0
-        ibox = (int(ix.min()), int(iy.min()), int(ix.max()) + 1, int(iy.max()) + 1)
+        iy, ix = ys[at], xs[at]
+        ibox = (int(ix.min()) + x0, int(iy.min()) + y0, int(ix.max()) + 1 + x0, int(iy.max()) + 1 + y0)
+        iy, ix = iy - (ibox[1] - y0), ix - (ibox[0] - x0)
         for m, q in enumerate(others_px):
             if _meets(q, ibox):
-                covered[m, at] = _quad_mask(q, ibox)[iy - ibox[1], ix - ibox[0]]
+                covered[m, at] = _quad_mask(q, ibox)[iy, ix]
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
@@ -200,9 +206,11 @@ def centre_from_ends(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, l
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
-    plus = find_end(s_mm, dh_mm, thickness_mm, length_mm / 2)
-    minus = find_end(-s_mm, dh_mm, thickness_mm, length_mm / 2)
-    if plus is None or minus is None or abs(plus + minus - length_mm) > END_LENGTH_TOLERANCE_MM:
+    ends = np.abs(np.abs(s_mm) - length_mm / 2) < END_SEARCH_MM  # only the samples near either end matter
+    s, dh = s_mm[ends], dh_mm[ends]
+    plus = find_end(s, dh, thickness_mm, length_mm / 2)
+    minus = None if plus is None else find_end(-s, dh, thickness_mm, length_mm / 2)
+    if minus is None or abs(plus + minus - length_mm) > END_LENGTH_TOLERANCE_MM:
         return None
     return 0.5 * (plus - minus)
 
@@ -228,18 +236,13 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(b[1] - a[1], b[0] - a[0]))) % 180.0
 
 
-def _scaled_quad_px(rbox: np.ndarray, H_inv: np.ndarray, length: float, width: float) -> np.ndarray:
-    """The image quad of the box with its length and width scaled."""
-    scaled = np.asarray(rbox, dtype=np.float64).copy()
-    scaled[2] *= length
-    scaled[3] *= width
-    return roi_to_image(H_inv, rbox_to_corners(scaled))
-
-
-def _patch(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[np.ndarray]) -> DepthPatch:
-    """The box's depth patch: its axis strip past both ends, whose inner quad measures the height."""
-    return depth_patch(depth_mm, _scaled_quad_px(rbox, H_inv, STRIP_LENGTH, STRIP_WIDTH), others_px,
-                       _scaled_quad_px(rbox, H_inv, INNER_LENGTH, INNER_WIDTH))
+def _patches(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[Sequence[np.ndarray]]
+             ) -> list[DepthPatch]:
+    """Each box's depth patch: its axis strip past both ends, whose inner quad measures the height, with the
+    coverage by its ``others_px``."""
+    strips = _scaled_quads_px(H_inv, boxes, STRIP_LENGTH, STRIP_WIDTH)
+    inners = _scaled_quads_px(H_inv, boxes, INNER_LENGTH, INNER_WIDTH)
+    return [depth_patch(depth_mm, s, o, i) for s, i, o in zip(strips, inners, others_px, strict=True)]
 
 
 def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardPose) -> np.ndarray:
@@ -258,42 +261,42 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     """
     rbox = np.asarray(rbox, dtype=np.float64)
     K_inv = np.linalg.inv(K)
-    patch = _patch(rbox, H_inv, depth_mm, list(exclude_px))
+    patch = _patches(rbox[None], H_inv, depth_mm, [list(exclude_px)])[0]
     keep, share = patch.select(range(len(exclude_px)))
     strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
-    return _pose_from_depth(rbox, H_inv, K_inv, pose, strip[keep], share, strip,
+    return _pose_from_depth(rbox, H_inv, K_inv, pose, strip, keep, share,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                             min_valid_share=min_valid_share)
 
 
-def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, points: np.ndarray,
-                     share: float, strip: np.ndarray, *, fallback_height_mm: float, part_thickness_mm: float,
+def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, strip: np.ndarray,
+                     keep: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the object's selected depth and its whole axis strip (:func:`_patch`), both
-    back-projected into the board frame (N, 3): the box's rays met at the part's height, its middle moved
-    along the axis to halfway between the part's ends where the depth shows both."""
+    """``metric_pose`` from the depth of the object's axis strip (:func:`_patches`), back-projected into the
+    board frame (N, 3), of which ``keep`` measures the object: the box's rays met at the part's height, its
+    middle moved along the axis to halfway between the part's ends where the depth shows both."""
     # the centre and two points on the long axis (for its direction), as rays in the board frame
     a = np.deg2rad(rbox[4])
     half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
     origin, dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, np.stack([rbox[:2], rbox[:2] - half,
                                                                              rbox[:2] + half])))
     centre_dir, end_dirs = dirs[:1], dirs[1:]
-    low = len(points) < MIN_DEPTH_PIXELS or share < min_valid_share
+    low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
     slope = 0.0
     if low:
         h = fallback_height_mm
     else:
-        guess = _on_height(origin, centre_dir, median(-points[:, 2]))[0]
+        heights = -strip[:, 2]
+        guess = _on_height(origin, centre_dir, median(heights[keep]))[0]
         ends = _on_height(origin, end_dirs, float(-guess[2]))
         axis = _unit_xy(ends[1] - ends[0])
-        h, slope = fit_height_along_axis((points[:, :2] - guess[:2]) @ axis, -points[:, 2])
+        s = (strip[:, :2] - guess[:2]) @ axis
+        h, slope = fit_height_along_axis(s[keep], heights[keep])
     middle = _on_height(origin, centre_dir, h - part_thickness_mm / 2)[0]
     ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
     if not low:
-        axis = _unit_xy(ends[1] - ends[0])
-        s0 = float((middle[:2] - guess[:2]) @ axis)  # the fit's s is measured from guess
-        s = (strip[:, :2] - guess[:2]) @ axis
-        offset = centre_from_ends(s - s0, -strip[:, 2] - (h + slope * s), part_thickness_mm,
+        s0 = float((middle[:2] - guess[:2]) @ axis)  # s is measured from guess
+        offset = centre_from_ends(s - s0, heights - (h + slope * s), part_thickness_mm,
                                   float(np.linalg.norm((ends[1] - ends[0])[:2])))
         if offset is not None:
             middle = middle + offset * np.append(axis, 0.0)
@@ -317,7 +320,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     quads = outlines_px(H_inv, boxes)
     K_inv = np.linalg.inv(K)
-    patches = [_patch(b, H_inv, depth_mm, quads[:k] + quads[k + 1:]) for k, b in enumerate(boxes)]
+    patches = _patches(boxes, H_inv, depth_mm, [quads[:k] + quads[k + 1:] for k in range(len(boxes))])
     points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
     rough = []
     for p, pts in zip(patches, points, strict=True):
@@ -329,7 +332,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m, j in enumerate(others) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts[keep], share, pts,
+        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts, keep, share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm))
     return poses
 

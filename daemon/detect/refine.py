@@ -11,6 +11,8 @@ angles of generated pens by up to ±0.4° depending on their direction (error fr
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -32,29 +34,31 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
     gx = cv2.Scharr(gray, cv2.CV_32F, 1, 0)
     gy = cv2.Scharr(gray, cv2.CV_32F, 0, 1)
     h, w = gray.shape
-    cos_window = np.cos(np.deg2rad(2.0 * window_deg))
-    for k, box in enumerate(out):
-        region = box.copy()
-        region[3] *= widen
-        quad = rbox_to_corners(region)
-        x0, y0 = np.maximum(np.floor(quad.min(axis=0)).astype(int), 0)
-        x1, y1 = np.minimum(np.ceil(quad.max(axis=0)).astype(int) + 1, (w, h))
+    cos_window = math.cos(math.radians(2.0 * window_deg))
+    regions = out.copy()
+    regions[:, 3] *= widen
+    quads = rbox_to_corners(regions)
+    lows = np.maximum(np.floor(quads.min(axis=1)).astype(int), 0)
+    highs = np.minimum(np.ceil(quads.max(axis=1)).astype(int) + 1, (w, h))
+    for k, (quad, (x0, y0), (x1, y1)) in enumerate(zip(quads, lows, highs, strict=True)):
         if x0 >= x1 or y0 >= y1:
             continue
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.fillConvexPoly(mask, np.rint((quad - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
-        inside = mask.astype(bool)
+        inside = mask.view(bool)
         ax, ay = gx[y0:y1, x0:x1][inside], gy[y0:y1, x0:x1][inside]
         # |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
-        a, b, m = ax * ax - ay * ay, 2.0 * ax * ay, ax * ax + ay * ay
+        xx, yy = ax * ax, ay * ay
+        a, b, m = xx - yy, 2.0 * ax * ay, xx + yy
         # with y pointing down, the long edges' normal of a box at CCW angle a points at 90° − a
-        normal = np.deg2rad(90.0 - box[4])
-        c, s = np.cos(2.0 * normal), np.sin(2.0 * normal)
+        normal = math.radians(90.0 - out[k, 4])
+        c, s = math.cos(2.0 * normal), math.sin(2.0 * normal)
         # the gradient turned by −normal: within ±window of the normal iff cos(2·(θ − normal)) > cos(2·window)
-        turned_re, turned_im = a * c + b * s, b * c - a * s
+        turned_re = a * c + b * s
         near = turned_re > cos_window * m
-        if m[near].sum() < MIN_WEIGHT:
+        if float(m @ near) < MIN_WEIGHT:
             continue
-        mean_normal = normal + 0.5 * np.arctan2(turned_im[near].sum(), turned_re[near].sum())
-        out[k, 4] = (90.0 - np.degrees(mean_normal)) % 180.0
+        turned_im = b[near] * c - a[near] * s
+        mean_normal = normal + 0.5 * math.atan2(float(turned_im.sum()), float(turned_re @ near))
+        out[k, 4] = (90.0 - math.degrees(mean_normal)) % 180.0
     return out
