@@ -70,11 +70,16 @@ def _scaled_quads_px(H_inv: np.ndarray, boxes: np.ndarray, length: float, width:
     return roi_to_image(H_inv, rbox_to_corners(scaled).reshape(-1, 2)).reshape(-1, 4, 2)
 
 
+def _fill_quad(mask: np.ndarray, quad_px: np.ndarray, origin: tuple[int, int], value: int) -> None:
+    """Draw a pixel quadrilateral (sub-pixel corners) with ``value`` into ``mask``, whose (0, 0) is ``origin``."""
+    cv2.fillConvexPoly(mask, np.rint((quad_px - origin) * 16).astype(np.int32), value, cv2.LINE_8, shift=4)
+
+
 def _quad_mask(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-    """Mask over ``box`` = (x0, y0, x1, y1) of a pixel quadrilateral (sub-pixel corners)."""
+    """Mask over ``box`` = (x0, y0, x1, y1) of a pixel quadrilateral."""
     x0, y0, x1, y1 = box
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    cv2.fillConvexPoly(mask, np.rint((quad_px - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
+    _fill_quad(mask, quad_px, (x0, y0), 1)
     return mask > 0
 
 
@@ -119,18 +124,26 @@ def _meets(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> bool:
 
 def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray],
                 inner_px: np.ndarray | None = None) -> DepthPatch:
-    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (default: all), and their
-    coverage by each of ``others_px`` (image quads)."""
+    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it; default: all),
+    and their coverage by each of ``others_px`` (image quads)."""
     h, w = depth_mm.shape
     x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
     if x0 >= x1 or y0 >= y1:
         none = np.zeros(0, bool)
         return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
-    box = (int(x0), int(y0), int(x1), int(y1))
-    ys, xs = np.nonzero(_quad_mask(quad_px, box))
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    _fill_quad(mask, quad_px, (x0, y0), 1)
+    if inner_px is not None:
+        _fill_quad(mask, inner_px, (x0, y0), 2)
+    found = cv2.findNonZero(mask)  # x, y in row order; several times faster than np.nonzero
+    if found is None:
+        none = np.zeros(0, bool)
+        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
+    found = found.reshape(-1, 2)
+    xs, ys = found[:, 0], found[:, 1]
     values = depth_mm[y0:y1, x0:x1][ys, xs]
-    inner = np.ones(len(ys), bool) if inner_px is None else _quad_mask(inner_px, box)[ys, xs]
+    inner = np.ones(len(ys), bool) if inner_px is None else mask[ys, xs] == 2
     # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
     covered = np.zeros((len(others_px), len(ys)), bool)
     at = np.flatnonzero(inner)
@@ -181,18 +194,24 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     end covered by a higher object (samples above the top) is not seen. The split is met in board millimetres,
     so a part's end face, seen obliquely, lies at the end and not beyond it.
     """
+    half = thickness_mm / 2
     near = np.abs(s_mm - expected_mm) < END_SEARCH_MM
     s, dh = s_mm[near], dh_mm[near]
-    if np.count_nonzero((dh > thickness_mm / 2) & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
+    if len(s) < 2 * MIN_END_SAMPLES:
+        return None
+    above = dh > half
+    if np.count_nonzero(above & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
         return None
     order = np.argsort(s)
-    s, dh = s[order], dh[order]
-    below = dh < -thickness_mm / 2
-    on = ~below & (dh <= thickness_mm / 2)
-    # right[k]: samples a split after the first k places correctly, the 'on' ones before it and the lower after
-    right = np.concatenate([[0], np.cumsum(on.astype(np.int64) - below)]) + np.count_nonzero(below)
-    k = int(np.argmax(right))
-    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[k] < 0.85 * len(s):
+    s, dh, above = s[order], dh[order], above[order]
+    below = dh < -half
+    # a split after sample j places correctly the samples on the part up to j and the lower ones after it:
+    # the count of lower ones plus the running sum of +1 (on the part), −1 (lower), 0 (above)
+    j = int(np.argmax(np.cumsum(1 - 2 * below - above)))
+    k = j + 1
+    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES:
+        return None
+    if np.count_nonzero(~below[:k] & ~above[:k]) + np.count_nonzero(below[k:]) < 0.85 * len(s):
         return None
     return float(0.5 * (s[k - 1] + s[k]))
 

@@ -133,6 +133,7 @@ def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
     ((-63.0, 71.0), (-15.0, 0.0), 134.0, "one end against a part of the same height"),
     ((-45.0, 45.0), (-15.0, -15.0), 134.0, "ends much nearer than the box is long"),
     ((-63.0, 71.0), (-15.0, -15.0), 0.0, "no thickness known"),
+    ((-63.0, 71.0), (-15.0, -15.0), 400.0, "no samples where the ends should be"),
 ])
 def test_no_middle_from_ends_unless_both_are_seen_where_expected(ends: tuple[float, float],
                                                                  beyond: tuple[float, float], length: float,

@@ -45,8 +45,12 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
             continue
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.fillConvexPoly(mask, np.rint((quad - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
-        inside = mask.view(bool)
-        ax, ay = gx[y0:y1, x0:x1][inside], gy[y0:y1, x0:x1][inside]
+        found = cv2.findNonZero(mask)  # several times faster than boolean indexing
+        if found is None:
+            continue
+        found = found.reshape(-1, 2)
+        xs, ys = found[:, 0] + x0, found[:, 1] + y0
+        ax, ay = gx[ys, xs], gy[ys, xs]
         # |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
         xx, yy = ax * ax, ay * ay
         a, b, m = xx - yy, 2.0 * ax * ay, xx + yy
