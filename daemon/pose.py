@@ -115,13 +115,6 @@ class DepthPatch:
         return region[self.valid], share
 
 
-def _meets(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> bool:
-    """Whether the quad's bounding box meets ``box`` = (x0, y0, x1, y1)."""
-    x0, y0, x1, y1 = box
-    return bool(quad_px[:, 0].max() >= x0 and quad_px[:, 0].min() < x1 and quad_px[:, 1].max() >= y0
-                and quad_px[:, 1].min() < y1)
-
-
 def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray],
                 inner_px: np.ndarray | None = None) -> DepthPatch:
     """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it; default: all),
@@ -151,9 +144,11 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
         iy, ix = ys[at], xs[at]
         ibox = (int(ix.min()) + x0, int(iy.min()) + y0, int(ix.max()) + 1 + x0, int(iy.max()) + 1 + y0)
         iy, ix = iy - (ibox[1] - y0), ix - (ibox[0] - x0)
-        for m, q in enumerate(others_px):
-            if _meets(q, ibox):
-                covered[m, at] = _quad_mask(q, ibox)[iy, ix]
+        quads = np.asarray(others_px, dtype=np.float64).reshape(-1, 4, 2)
+        lo, hi = quads.min(axis=1), quads.max(axis=1)
+        meets = (hi[:, 0] >= ibox[0]) & (lo[:, 0] < ibox[2]) & (hi[:, 1] >= ibox[1]) & (lo[:, 1] < ibox[3])
+        for m in np.flatnonzero(meets):
+            covered[m, at] = _quad_mask(quads[m], ibox)[iy, ix]
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
