@@ -25,8 +25,9 @@ MAX_SLOPE = float(np.tan(np.deg2rad(35.0)))
 """A fitted tilt steeper than this is a fit across two parts, not one part: the median is used instead."""
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
-STRIP_LENGTH, STRIP_WIDTH = 1.5, 0.5
-"""The strip along the box's axis (shares of its length and width) whose depth shows where the part ends."""
+STRIP_LENGTH, STRIP_WIDTH = 1.2, 0.5
+"""The strip along the box's axis (shares of its length and width) whose depth shows where the part ends: 10 %
+of its length past each end (on the second validation set 1.2 gave 2.97 mm, 1.3 3.02 mm, 1.5 3.05 mm)."""
 END_SEARCH_MM = 20.0
 """How far on either side of each box end the part's end is looked for in the depth."""
 END_LENGTH_TOLERANCE_MM = 12.0
