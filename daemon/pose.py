@@ -34,6 +34,7 @@ END_LENGTH_TOLERANCE_MM = 12.0
 """Ends found in the depth are used only if their distance is the box's length within this (else the split
 found was the edge of something else)."""
 MIN_END_SAMPLES = 3
+"""Depth samples needed on each side of an end's split."""
 COVER_CHECK_MM = 8.0
 """An end is covered when samples higher than the part lie beyond this far inside it."""
 
@@ -123,15 +124,14 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     h, w = depth_mm.shape
     x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
-    if x0 >= x1 or y0 >= y1:
-        none = np.zeros(0, bool)
-        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
-    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    _fill_quad(mask, quad_px, (x0, y0), 1)
-    if inner_px is not None:
-        _fill_quad(mask, inner_px, (x0, y0), 2)
-    found = cv2.findNonZero(mask)  # x, y in row order; several times faster than np.nonzero
-    if found is None:
+    found = None
+    if x0 < x1 and y0 < y1:
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        _fill_quad(mask, quad_px, (x0, y0), 1)
+        if inner_px is not None:
+            _fill_quad(mask, inner_px, (x0, y0), 2)
+        found = cv2.findNonZero(mask)  # x, y in row order; several times faster than np.nonzero
+    if found is None:  # off the image or empty
         none = np.zeros(0, bool)
         return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
     found = found.reshape(-1, 2)
@@ -216,7 +216,7 @@ def centre_from_ends(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, l
     """Axis offset of the part's middle from s = 0, where both its ends show in the depth (samples as in
     :func:`find_end`, ends expected at ±``length_mm`` / 2); None unless both are seen at about that distance.
 
-    The network places a box's centre along a long part to about 1.5 px (2.7 mm); a part's ends in the depth
+    The network places a box's centre along a long part to about 1.4 px (2.6 mm); a part's ends in the depth
     fix it to about a millimetre where they are in the open.
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
