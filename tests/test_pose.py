@@ -73,6 +73,12 @@ def test_pen_across_another_keeps_each_its_own_height() -> None:
     assert metric_pose(boxes[0], H_inv, depth, K, pose, fallback_height_mm=0.0).position_mm[2] > 25.0
 
 
+def test_a_frame_without_boxes_has_no_poses() -> None:
+    pose = _straight_down()
+    assert metric_poses(np.zeros((0, 5)), np.linalg.inv(_roi_homography(pose)), _flat_depth(pose, 0.0), K, pose,
+                        fallback_height_mm=0.0, part_thickness_mm=15.0) == []
+
+
 def test_box_centre_is_the_middle_of_a_thick_part_seen_obliquely() -> None:
     """The ray through the box centre meets the part's middle, half its thickness below the pick point."""
     pose = _straight_down()
