@@ -117,10 +117,10 @@ class DepthPatch:
         return region[self.valid], share
 
 
-def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray],
-                inner_px: np.ndarray | None = None) -> DepthPatch:
-    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it; default: all),
-    and their coverage by each of ``others_px`` (image quads)."""
+def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray], inner_px: np.ndarray
+                ) -> DepthPatch:
+    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it), and their
+    coverage by each of ``others_px`` (image quads)."""
     h, w = depth_mm.shape
     x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
     x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
@@ -128,8 +128,7 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     if x0 < x1 and y0 < y1:
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         _fill_quad(mask, quad_px, (x0, y0), 1)
-        if inner_px is not None:
-            _fill_quad(mask, inner_px, (x0, y0), 2)
+        _fill_quad(mask, inner_px, (x0, y0), 2)
         found = cv2.findNonZero(mask)  # x, y in row order; several times faster than np.nonzero
     if found is None:  # off the image or empty
         none = np.zeros(0, bool)
@@ -137,7 +136,7 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     found = found.reshape(-1, 2)
     xs, ys = found[:, 0], found[:, 1]
     values = depth_mm[y0:y1, x0:x1][ys, xs]
-    inner = np.ones(len(ys), bool) if inner_px is None else mask[ys, xs] == 2
+    inner = mask[ys, xs] == 2
     # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
     covered = np.zeros((len(others_px), len(ys)), bool)
     at = np.flatnonzero(inner)
@@ -203,11 +202,10 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     below = dh < -half
     # a split after sample j places correctly the samples on the part up to j and the lower ones after it:
     # the count of lower ones plus the running sum of +1 (on the part), −1 (lower), 0 (above)
-    j = int(np.argmax(np.cumsum(1 - 2 * below - above)))
+    right = np.cumsum(1 - 2 * below - above) + np.count_nonzero(below)
+    j = int(np.argmax(right))
     k = j + 1
-    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES:
-        return None
-    if np.count_nonzero(~below[:k] & ~above[:k]) + np.count_nonzero(below[k:]) < 0.85 * len(s):
+    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
         return None
     return float(0.5 * (s[k - 1] + s[k]))
 
