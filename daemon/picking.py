@@ -17,6 +17,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
 from daemon.markers import BoardPose
 from daemon.pose import Pose
 
@@ -126,15 +127,15 @@ def heights_in_footprint(depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardP
     pts = np.c_[quad_mm, np.full(4, -at_height_mm)]  # board frame, z into the table
     cam = pts @ board_pose.R.T + board_pose.t
     px = (cam @ K.T)[:, :2] / cam[:, 2:3]
-    h, w = depth_mm.shape
-    x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int), 0)
-    x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 1, (w, h))
-    if x0 >= x1 or y0 >= y1:
+    window = quad_window(px, depth_mm.shape)
+    if window is None:
         return np.zeros(0)
+    x0, y0, x1, y1 = window
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    cv2.fillConvexPoly(mask, np.rint((px - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
+    fill_quad(mask, px, (x0, y0))
     z = depth_mm[y0:y1, x0:x1].astype(np.float64)
-    ys, xs = np.nonzero((mask > 0) & (z > 0))
+    mask[z <= 0] = 0
+    xs, ys = mask_pixels(mask)
     if not len(xs):
         return np.zeros(0)
     rays = np.c_[xs + x0, ys + y0, np.ones(len(xs))] @ np.linalg.inv(K).T

@@ -11,9 +11,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from daemon.geometry.raster import fill_quad, mask_pixels, quad_mask, quad_window
 from daemon.geometry.rbox import rbox_to_corners
 from daemon.markers import BoardPose
 
@@ -72,19 +72,6 @@ def _scaled_quads_px(H_inv: np.ndarray, boxes: np.ndarray, length: float, width:
     return roi_to_image(H_inv, rbox_to_corners(scaled).reshape(-1, 2)).reshape(-1, 4, 2)
 
 
-def _fill_quad(mask: np.ndarray, quad_px: np.ndarray, origin: tuple[int, int], value: int) -> None:
-    """Draw a pixel quadrilateral (sub-pixel corners) with ``value`` into ``mask``, whose (0, 0) is ``origin``."""
-    cv2.fillConvexPoly(mask, np.rint((quad_px - origin) * 16).astype(np.int32), value, cv2.LINE_8, shift=4)
-
-
-def _quad_mask(quad_px: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-    """Mask over ``box`` = (x0, y0, x1, y1) of a pixel quadrilateral."""
-    x0, y0, x1, y1 = box
-    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    _fill_quad(mask, quad_px, (x0, y0), 1)
-    return mask > 0
-
-
 @dataclass(frozen=True)
 class DepthPatch:
     """The depth over one object's axis strip: its valid pixels, which of them lie in the inner quad whose depth
@@ -121,20 +108,17 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
                 ) -> DepthPatch:
     """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it), and their
     coverage by each of ``others_px`` (image quads)."""
-    h, w = depth_mm.shape
-    x0, y0 = np.maximum(np.floor(quad_px.min(axis=0)).astype(int), 0)
-    x1, y1 = np.minimum(np.ceil(quad_px.max(axis=0)).astype(int) + 1, (w, h))
-    found = None
-    if x0 < x1 and y0 < y1:
+    window = quad_window(quad_px, depth_mm.shape)
+    xs = ys = np.zeros(0, np.int32)
+    if window is not None:
+        x0, y0, x1, y1 = window
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        _fill_quad(mask, quad_px, (x0, y0), 1)
-        _fill_quad(mask, inner_px, (x0, y0), 2)
-        found = cv2.findNonZero(mask)  # x, y in row order; several times faster than np.nonzero
-    if found is None:  # off the image or empty
+        fill_quad(mask, quad_px, (x0, y0), 1)
+        fill_quad(mask, inner_px, (x0, y0), 2)
+        xs, ys = mask_pixels(mask)
+    if not len(xs):  # off the image or empty
         none = np.zeros(0, bool)
         return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
-    found = found.reshape(-1, 2)
-    xs, ys = found[:, 0], found[:, 1]
     values = depth_mm[y0:y1, x0:x1][ys, xs]
     inner = mask[ys, xs] == 2
     # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
@@ -148,7 +132,7 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
         lo, hi = quads.min(axis=1), quads.max(axis=1)
         meets = (hi[:, 0] >= ibox[0]) & (lo[:, 0] < ibox[2]) & (hi[:, 1] >= ibox[1]) & (lo[:, 1] < ibox[3])
         for m in np.flatnonzero(meets):
-            covered[m, at] = _quad_mask(quads[m], ibox)[iy, ix]
+            covered[m, at] = quad_mask(quads[m], ibox)[iy, ix]
     valid = values > 0
     px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)

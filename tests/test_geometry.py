@@ -25,6 +25,7 @@ from daemon.geometry.iou import (
     rbox_iou_matrix,
 )
 from daemon.geometry.nms import nms_with_voting, rotated_nms
+from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
 from daemon.geometry.rbox import rbox_to_corners
 
 PEN = (70.0, 18.0)  # a pen in the 300 px ROI, length × width
@@ -533,3 +534,16 @@ def test_voting_includes_duplicates_an_earlier_box_suppressed() -> None:
     keep, voted = nms_with_voting(boxes, scores, 0.3, 0.45)
     assert keep.tolist() == [0, 2]
     np.testing.assert_allclose(voted[:, 1], [(0.9 * 100 + 0.5 * 106) / 1.4, (0.8 * 112 + 0.5 * 106) / 1.3])
+
+
+def test_quad_pixels_are_the_rasterised_quad_inside_the_image() -> None:
+    """A 10 × 4 px quad at sub-pixel corners: its window, its 40 pixels in row order; off the image: nothing."""
+    quad = np.array([[10.0, 20.0], [19.0, 20.0], [19.0, 23.0], [10.0, 23.0]])
+    window = quad_window(quad, (480, 640))
+    assert window == (10, 20, 20, 24)
+    mask = np.zeros((window[3] - window[1], window[2] - window[0]), np.uint8)
+    fill_quad(mask, quad, window[:2])
+    xs, ys = mask_pixels(mask)
+    assert len(xs) == 40 and list(ys) == sorted(ys)
+    assert quad_window(quad + 1000.0, (480, 640)) is None
+    assert len(mask_pixels(np.zeros((3, 3), np.uint8))[0]) == 0

@@ -16,6 +16,7 @@ import math
 import cv2
 import numpy as np
 
+from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
 from daemon.geometry.rbox import rbox_to_corners
 
 WINDOW_DEG = 20.0
@@ -33,24 +34,20 @@ def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WIN
     gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY).astype(np.float32) if roi.ndim == 3 else roi.astype(np.float32)
     gx = cv2.Scharr(gray, cv2.CV_32F, 1, 0)
     gy = cv2.Scharr(gray, cv2.CV_32F, 0, 1)
-    h, w = gray.shape
     cos_window = math.cos(math.radians(2.0 * window_deg))
     regions = out.copy()
     regions[:, 3] *= widen
-    quads = rbox_to_corners(regions)
-    lows = np.maximum(np.floor(quads.min(axis=1)).astype(int), 0)
-    highs = np.minimum(np.ceil(quads.max(axis=1)).astype(int) + 1, (w, h))
-    for k, (quad, (x0, y0), (x1, y1)) in enumerate(zip(quads, lows, highs, strict=True)):
-        if x0 >= x1 or y0 >= y1:
+    for k, quad in enumerate(rbox_to_corners(regions)):
+        window = quad_window(quad, gray.shape)
+        if window is None:
             continue
+        x0, y0, x1, y1 = window
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.fillConvexPoly(mask, np.rint((quad - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, shift=4)
-        found = cv2.findNonZero(mask)  # several times faster than boolean indexing
-        if found is None:
+        fill_quad(mask, quad, (x0, y0))
+        xs, ys = mask_pixels(mask)
+        if not len(xs):
             continue
-        found = found.reshape(-1, 2)
-        xs, ys = found[:, 0] + x0, found[:, 1] + y0
-        ax, ay = gx[ys, xs], gy[ys, xs]
+        ax, ay = gx[ys + y0, xs + x0], gy[ys + y0, xs + x0]
         # |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
         xx, yy = ax * ax, ay * ay
         a, b, m = xx - yy, 2.0 * ax * ay, xx + yy
