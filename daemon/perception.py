@@ -103,4 +103,5 @@ class Perception:
             h_c = camera_height_mm(view.pose)
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
         return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
-                            part_thickness_mm=self.part_thickness_mm)
+                            part_thickness_mm=self.part_thickness_mm,
+                            occluders=det.scores > self.detector.sure_score)

@@ -306,27 +306,30 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
-                 fallback_height_mm: float, part_thickness_mm: float) -> list[Pose]:
+                 fallback_height_mm: float, part_thickness_mm: float, occluders: np.ndarray | None = None
+                 ) -> list[Pose]:
     """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
 
     Where two boxes overlap, the depth belongs to the upper object. Which one that is follows from each box's
     rough height, the median over the pixels no other box covers: a box more than half a part thickness
     higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there), so a pen in
-    a pile keeps its own surface and never takes the height of the pen across it.
+    a pile keeps its own surface and never takes the height of the pen across it. ``occluders`` (N,) bool marks
+    the boxes that may cover others (None: all), so that unsure detections cannot take depth from sure ones.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    cover = np.ones(len(boxes), bool) if occluders is None else np.asarray(occluders, bool)
     quads = outlines_px(H_inv, boxes)
     K_inv = np.linalg.inv(K)
-    patches = _patches(boxes, H_inv, depth_mm, [quads[:k] + quads[k + 1:] for k in range(len(boxes))])
+    others = [[j for j in np.flatnonzero(cover) if j != k] for k in range(len(boxes))]
+    patches = _patches(boxes, H_inv, depth_mm, [[quads[j] for j in o] for o in others])
     points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
     rough = []
-    for p, pts in zip(patches, points, strict=True):
-        keep, _ = p.select(range(len(boxes) - 1))
+    for p, pts, o in zip(patches, points, others, strict=True):
+        keep, _ = p.select(range(len(o)))
         rough.append(median(-pts[keep, 2]) if np.count_nonzero(keep) >= MIN_DEPTH_PIXELS else None)
     poses = []
     for k, (b, p, pts) in enumerate(zip(boxes, patches, points, strict=True)):
-        others = [j for j in range(len(boxes)) if j != k]
-        above = [m for m, j in enumerate(others) if rough[j] is not None
+        above = [m for m, j in enumerate(others[k]) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
         poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts, keep, share,

@@ -186,7 +186,7 @@ def test_a_visible_pen_keeps_the_priors_a_hidden_pen_under_it_fits_better() -> N
     learns it; only what fits the hidden pen alone is ignored."""
     priors = make_priors(PriorConfig.shipped())
     visible = np.array(PEN)
-    hidden = visible + (5.0 * np.sin(np.deg2rad(PEN[4])), 5.0 * np.cos(np.deg2rad(PEN[4])), 0.0, 0.0, 6.0)
+    hidden = visible + np.array([5.0 * np.sin(np.deg2rad(PEN[4])), 5.0 * np.cos(np.deg2rad(PEN[4])), 0.0, 0.0, 6.0])
     q = ariou180_matrix(priors, [visible, hidden])
     matched, quality = match_priors(priors, [visible, hidden], ignore=[False, True])
     fits_visible = q[:, 0] >= 0.5

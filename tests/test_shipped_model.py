@@ -75,6 +75,28 @@ def test_fresh_generated_scenes(detector: Detector, tmp_path: Path) -> None:
     assert found / total >= 0.9 and false <= 0.1 * total
 
 
+def test_eval_threshold_leaves_the_daemons_detections_and_poses_as_they_are(detector: Detector,
+                                                                            tmp_path: Path) -> None:
+    """``binpick eval`` keeps detections down to 0.05 for the PR curve; those above the operating threshold,
+    their boxes and their poses must still be exactly what the daemon (cut at that threshold) computes, or the
+    figures would describe another pipeline. The low-score boxes neither vote nor hide depth."""
+    generate(tmp_path / "rec", 10, seed=8080, preset="paper", progress=False)
+    rec = Recording(tmp_path / "rec")
+    daemon = Perception(rec.info.board, detector)
+    evaluation = Perception(rec.info.board, Detector(SHIPPED, score_threshold=0.05))
+    compared = 0
+    for f in rec:
+        sure, every = daemon.process(f.color, f.depth, f.K), evaluation.process(f.color, f.depth, f.K)
+        n = len(sure.detections)
+        assert len(every.detections) > n  # the tail exists, or nothing is tested
+        np.testing.assert_array_equal(every.detections.scores[:n], sure.detections.scores)
+        np.testing.assert_allclose(every.detections.boxes[:n], sure.detections.boxes, atol=1e-9)
+        np.testing.assert_allclose([p.position_mm for p in every.poses[:n]], [p.position_mm for p in sure.poses],
+                                   atol=1e-6)
+        compared += n
+    assert compared > 20
+
+
 def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
     from tools.cli import main as cli
 

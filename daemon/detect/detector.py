@@ -52,6 +52,12 @@ class Detector:
         self._input = self.session.get_inputs()[0].name
 
     @property
+    def sure_score(self) -> float:
+        """The card's operating threshold: detections scoring above it vote in NMS and hide the depth of
+        parts under them, so the boxes and poses ``binpick eval`` measures at a low threshold are the daemon's."""
+        return self.card.score_threshold
+
+    @property
     def size(self) -> int:
         return self.card.input_size_px
 
@@ -77,7 +83,7 @@ class Detector:
     def decode(self, loc: np.ndarray, conf: np.ndarray) -> Detections:
         """Detections from raw outputs (thresholds from the card unless overridden)."""
         return postprocess(loc, conf, self.priors, self.card.variances, score_threshold=self.score_threshold,
-                           nms_iou=self.nms_iou)
+                           nms_iou=self.nms_iou, min_vote_score=self.sure_score)
 
     def detect(self, roi: np.ndarray) -> Detections:
         """Rotated boxes, scores and class ids in one ROI image."""

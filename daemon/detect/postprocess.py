@@ -41,12 +41,12 @@ def class_probabilities(logits: np.ndarray) -> np.ndarray:
 
 
 def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, variances: Sequence[float], *,
-                score_threshold: float, nms_iou: float, vote_iou: float | None = VOTE_IOU, max_detections: int = 100,
-                pre_nms_top_k: int = 1000) -> Detections:
+                score_threshold: float, nms_iou: float, vote_iou: float | None = VOTE_IOU, min_vote_score: float = 0.0,
+                max_detections: int = 100, pre_nms_top_k: int = 1000) -> Detections:
     """Detections of one image from its offsets (P, 5) and class logits (P, C + 1).
 
-    Each box kept by NMS is refined by box voting over the candidates overlapping it by more than
-    ``vote_iou`` (None: the NMS winners as they are).
+    Each box kept by NMS is refined by box voting over the candidates scoring above ``min_vote_score``
+    that overlap it by more than ``vote_iou`` (None: the NMS winners as they are).
     """
     if logits.shape[1] == 2:  # one class: the softmax of two logits is a sigmoid of their difference
         margin = logits[:, 1] - logits[:, 0]
@@ -64,11 +64,13 @@ def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, varianc
     if len(cand) == 0:
         return Detections.empty()
     if len(cand) > pre_nms_top_k:
-        top = np.argpartition(-cand_scores, pre_nms_top_k)[:pre_nms_top_k]
+        # in prior order, as without the cut: quantized scores tie, and NMS breaks ties by that order
+        top = np.sort(np.argpartition(-cand_scores, pre_nms_top_k)[:pre_nms_top_k])
         cand, cls, cand_scores = cand[top], cls[top], cand_scores[top]
     boxes = decode(loc[cand], priors[cand], variances)
     if vote_iou is None:
         keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls)
         return Detections(boxes[keep], cand_scores[keep], cls[keep])
-    keep, voted = nms_with_voting(boxes, cand_scores, nms_iou, vote_iou, max_output=max_detections, class_ids=cls)
+    keep, voted = nms_with_voting(boxes, cand_scores, nms_iou, vote_iou, max_output=max_detections, class_ids=cls,
+                                  min_vote_score=min_vote_score)
     return Detections(voted, cand_scores[keep], cls[keep])

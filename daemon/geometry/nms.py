@@ -24,17 +24,20 @@ def rotated_nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, *, ma
 
 
 def nms_with_voting(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou: float, *,
-                    max_output: int | None = None, class_ids: ArrayLike | None = None
+                    max_output: int | None = None, class_ids: ArrayLike | None = None, min_vote_score: float = 0.0
                     ) -> tuple[np.ndarray, np.ndarray]:
     """``rotated_nms`` indices, and each kept box replaced by the score-weighted mean of its duplicates.
 
     Box voting (Gidaris & Komodakis, 2015): the neighbouring priors that fire on one object regress it with
     independent errors, so their mean locates it better than the single best box. A kept box averages itself
     and every candidate of its class whose IoU with it exceeds ``vote_iou`` (decided in the same call as the
-    suppression); angles are averaged as doubled angles, so 179° and 1° give 0°.
+    suppression); angles are averaged as doubled angles, so 179° and 1° give 0°. Candidates scoring at most
+    ``min_vote_score`` do not vote (a detector keeps the scores above its threshold): its sure boxes then do not
+    depend on how low the threshold goes.
     """
     keep, members = _greedy(boxes, scores, iou_threshold, vote_iou, max_output, class_ids)
     b, s = _as_boxes(boxes), np.asarray(scores, dtype=np.float64)
+    members = [m[(s[m] > min_vote_score) | (m == m[0])] for m in members]
     voted = np.zeros((len(keep), 5))
     for n, m in enumerate(members):
         w = s[m] / s[m].sum()
