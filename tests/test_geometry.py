@@ -537,18 +537,18 @@ def test_voting_includes_duplicates_an_earlier_box_suppressed() -> None:
 
 
 def test_candidates_at_or_below_the_vote_floor_do_not_vote() -> None:
-    """With ``min_vote_score`` at the operating threshold, the kept boxes are what a detector cut at that
-    threshold would give: the 0.3 and 0.5 candidates stay out of the 0.9 box's mean (a box below the floor keeps
-    itself)."""
+    """With ``min_vote_score`` at the operating threshold, a sure box is what a detector cut at that threshold
+    would give: the 0.3 and 0.5 candidates stay out of the 0.9 box's mean. A box below the floor is voted on by
+    all its duplicates."""
     boxes = np.array([[100, 100, 70, 18, 0], [102, 100, 70, 18, 0], [104, 100, 70, 18, 0], [106, 100, 70, 18, 0],
-                      [200, 200, 70, 18, 0]], float)
-    scores = np.array([0.9, 0.3, 0.5, 0.7, 0.2])
+                      [200, 200, 70, 18, 0], [202, 200, 70, 18, 0]], float)
+    scores = np.array([0.9, 0.3, 0.5, 0.7, 0.2, 0.1])
     keep, voted = nms_with_voting(boxes, scores, 0.3, 0.6, min_vote_score=0.5)
     _, above = nms_with_voting(boxes[[0, 3]], scores[[0, 3]], 0.3, 0.6)
     assert keep.tolist() == [0, 4]
     np.testing.assert_allclose(voted[0], above[0])
     np.testing.assert_allclose(voted[0, 0], (0.9 * 100 + 0.7 * 106) / 1.6)
-    np.testing.assert_allclose(voted[1], boxes[4])
+    np.testing.assert_allclose(voted[1, 0], (0.2 * 200 + 0.1 * 202) / 0.3)
 
 
 def test_quad_pixels_are_the_rasterised_quad_inside_the_image() -> None:

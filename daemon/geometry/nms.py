@@ -31,13 +31,13 @@ def nms_with_voting(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, v
     Box voting (Gidaris & Komodakis, 2015): the neighbouring priors that fire on one object regress it with
     independent errors, so their mean locates it better than the single best box. A kept box averages itself
     and every candidate of its class whose IoU with it exceeds ``vote_iou`` (decided in the same call as the
-    suppression); angles are averaged as doubled angles, so 179° and 1° give 0°. Candidates scoring at most
-    ``min_vote_score`` do not vote (a detector keeps the scores above its threshold): its sure boxes then do not
-    depend on how low the threshold goes.
+    suppression); angles are averaged as doubled angles, so 179° and 1° give 0°. A box scoring above
+    ``min_vote_score`` is voted on only by candidates scoring above it too (a detector keeps the scores above
+    its threshold), so its sure boxes do not depend on how low the threshold goes; the others by all.
     """
     keep, members = _greedy(boxes, scores, iou_threshold, vote_iou, max_output, class_ids)
     b, s = _as_boxes(boxes), np.asarray(scores, dtype=np.float64)
-    members = [m[(s[m] > min_vote_score) | (m == m[0])] for m in members]
+    members = [m[s[m] > min_vote_score] if s[m[0]] > min_vote_score else m for m in members]
     voted = np.zeros((len(keep), 5))
     for n, m in enumerate(members):
         w = s[m] / s[m].sum()
