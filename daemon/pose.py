@@ -314,7 +314,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     rough height, the median over the pixels no other box covers: a box more than half a part thickness
     higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there), so a pen in
     a pile keeps its own surface and never takes the height of the pen across it. ``occluders`` (N,) bool marks
-    the boxes that may cover others (None: all), so that unsure detections cannot take depth from sure ones.
+    the boxes that may cover others (None: all), so that an unsure detection cannot hide a sure one's depth.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     cover = np.ones(len(boxes), bool) if occluders is None else np.asarray(occluders, bool)

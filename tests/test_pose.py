@@ -71,6 +71,10 @@ def test_pen_across_another_keeps_each_its_own_height() -> None:
     assert upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
     # without knowing which one lies on top, the shared pixels would be the upper pen's: its height
     assert metric_pose(boxes[0], H_inv, depth, K, pose, fallback_height_mm=0.0).position_mm[2] > 25.0
+    # an upper box that may not cover others (an unsure detection) leaves the lower pen all its pixels
+    lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0,
+                                occluders=np.array([True, False]))
+    assert lower.position_mm[2] > 25.0 and upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
 
 
 def test_a_frame_without_boxes_has_no_poses() -> None:
