@@ -45,8 +45,9 @@ def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, varianc
                 max_detections: int = 100, pre_nms_top_k: int = 1000) -> Detections:
     """Detections of one image from its offsets (P, 5) and class logits (P, C + 1).
 
-    Each box kept by NMS is refined by box voting over the candidates scoring above ``min_vote_score``
-    that overlap it by more than ``vote_iou`` (None: the NMS winners as they are).
+    Each box kept by NMS is refined by box voting over the candidates that overlap it by more than
+    ``vote_iou`` (None: the NMS winners as they are); a box scoring above ``min_vote_score`` only by those
+    scoring above it too (:func:`nms_with_voting`).
     """
     if logits.shape[1] == 2:  # one class: the softmax of two logits is a sigmoid of their difference
         margin = logits[:, 1] - logits[:, 0]
