@@ -1,7 +1,8 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
-markers → ROI (homography, board pose) → warp → network → decode + NMS + edge angle refinement → back to
-the image (paper Eq. 8) → pose of every detection; each stage timed. With a commissioning baseline the
+markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
+→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection; each stage
+timed. With a commissioning baseline the
 markers are also checked for drift: moved markers, or fewer than two agreeing, stop the cycle before
 detection; hidden markers with the visible ones agreeing use the baseline's homography.
 """
@@ -20,6 +21,7 @@ from daemon.detect.detector import Detector
 from daemon.detect.postprocess import Detections
 from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
+from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
 from daemon.pose import PART_THICKNESS_MM, Pose, camera_height_mm, metric_poses, outlines_px, paper_pose
 
@@ -84,8 +86,9 @@ class Perception:
             timings.update(warp=0.0, infer=0.0, decode_nms=0.0, pose=0.0, total=timings["markers"])
             return PerceptionResult(view, None, Detections.empty(), [], timings, check)
         roi = warp_roi(color, view.H, self.size)
+        height = roi_height_map(depth, view.H, K, view.pose, self.size) if self.detector.takes_height else None
         t2 = time.perf_counter()
-        loc, conf = self.detector.infer(roi)
+        loc, conf = self.detector.infer(roi, height)
         t3 = time.perf_counter()
         det = self.detector.decode(loc, conf)
         det = replace(det, boxes=refine_angles(roi, det.boxes))

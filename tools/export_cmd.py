@@ -24,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         from tools.train.data import load_datasets
-        from tools.train.export import calibration_images, export_onnx, quantize_int8, write_model
+        from tools.train.export import calibration_inputs, export_onnx, quantize_int8, write_model
         from tools.train.trainer import load_checkpoint
     except ImportError as e:
         print(f"error: export needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
@@ -44,9 +44,10 @@ def main(args: argparse.Namespace) -> int:
                 nms_iou=args.nms_iou)
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:
-        samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]))
+        samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]),
+                                   with_height=meta.get("in_channels", 3) == 4)
         int8 = out.with_name(out.name + ".int8.onnx")
-        quantize_int8(fp32, int8, calibration_images(samples, args.calib_images))
+        quantize_int8(fp32, int8, calibration_inputs(samples, args.calib_images))
         write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, score_threshold=args.score_threshold,
                     nms_iou=args.nms_iou)
         print(f"wrote {int8} ({int8.stat().st_size / 1e6:.1f} MB) and its card")

@@ -61,22 +61,36 @@ class Detector:
     def size(self) -> int:
         return self.card.input_size_px
 
+    @property
+    def takes_height(self) -> bool:
+        """Whether the network's input includes the ROI height map (:func:`daemon.height_map.roi_height_map`)."""
+        return self.card.input_channels == 4
+
     def _check_shapes(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
-        s = self.card.input_size_px
-        if len(inputs) != 1 or list(inputs[0].shape)[1:] != [3, s, s]:
-            raise ModelError(f"{self.model_path}: input shape {inputs[0].shape} is not [1, 3, {s}, {s}] of its card")
+        s, c = self.card.input_size_px, self.card.input_channels
+        if len(inputs) != 1 or list(inputs[0].shape)[1:] != [c, s, s]:
+            raise ModelError(f"{self.model_path}: input shape {inputs[0].shape} is not [1, {c}, {s}, {s}] of its card")
         names = {o.name: list(o.shape) for o in outputs}
         p, c = prior_count(self.card.priors), len(self.card.classes) + 1
         if names.get("loc", [None])[1:] != [p, 5] or names.get("conf", [None])[1:] != [p, c]:
             raise ModelError(f"{self.model_path}: outputs {names} do not match the card's {p} priors × "
                              f"(5 offsets, {c} class scores)")
 
-    def infer(self, roi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Raw network outputs for one BGR ROI image: offsets (P, 5) and class logits (P, C + 1)."""
+    def infer(self, roi: np.ndarray, height: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Raw network outputs for one BGR ROI image (and its height map, mm, for a model that takes one):
+        offsets (P, 5) and class logits (P, C + 1)."""
         if roi.shape != (self.size, self.size, 3):
             raise ValueError(f"ROI must be {self.size}x{self.size}x3, got {roi.shape}")
-        x = np.ascontiguousarray(roi.transpose(2, 0, 1)[None], dtype=np.float32)
+        if self.takes_height != (height is not None):
+            raise ValueError(f"{self.model_path.name} " + ("needs the ROI height map (from depth): images without "
+                             "depth cannot be used with it" if self.takes_height else "takes no height map"))
+        x = np.empty((1, self.card.input_channels, self.size, self.size), np.float32)
+        x[0, :3] = roi.transpose(2, 0, 1)
+        if height is not None:
+            if height.shape != (self.size, self.size):
+                raise ValueError(f"height map must be {self.size}x{self.size}, got {height.shape}")
+            x[0, 3] = height
         loc, conf = self.session.run(["loc", "conf"], {self._input: x})
         return loc[0], conf[0]
 
@@ -85,6 +99,6 @@ class Detector:
         return postprocess(loc, conf, self.priors, self.card.variances, score_threshold=self.score_threshold,
                            nms_iou=self.nms_iou, min_vote_score=self.sure_score)
 
-    def detect(self, roi: np.ndarray) -> Detections:
-        """Rotated boxes, scores and class ids in one ROI image."""
-        return self.decode(*self.infer(roi))
+    def detect(self, roi: np.ndarray, height: np.ndarray | None = None) -> Detections:
+        """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one)."""
+        return self.decode(*self.infer(roi, height))

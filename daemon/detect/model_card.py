@@ -17,6 +17,10 @@ from daemon.detect.encoding import VARIANCES
 from daemon.detect.priors import PriorConfig
 
 CARD_FORMAT = "binpick-model/1"
+INPUT_LAYOUTS = {3: "NCHW float32 BGR 0..255 (normalised inside the graph)",
+                 4: "NCHW float32 BGR 0..255 + height above the board in mm, 0 where depth is invalid "
+                    "(normalised inside the graph)"}
+"""The network input for each channel count: colour only, or colour and the ROI height map."""
 
 
 class ModelError(RuntimeError):
@@ -37,7 +41,9 @@ class ModelCard:
     classes: list[str]
     variances: tuple[float, float, float, float, float] = VARIANCES
     input_size_px: int = 300
-    input_layout: str = "NCHW float32 BGR 0..255 (normalised inside the graph)"
+    input_channels: int = 3
+    """3: the BGR ROI; 4: BGR and the ROI's height above the board (:mod:`daemon.height_map`)."""
+    input_layout: str = INPUT_LAYOUTS[3]
     score_threshold: float = 0.5
     nms_iou: float = 0.3
     gflops: float = 0.0
@@ -73,6 +79,8 @@ def load_card(path: str | Path) -> ModelCard:
         raise ModelError(f"{path}: priors: {e}") from None
     if not card.classes:
         raise ModelError(f"{path}: classes: expected at least one class name")
+    if card.input_channels not in INPUT_LAYOUTS:
+        raise ModelError(f"{path}: input_channels: expected 3 (BGR) or 4 (BGR + height), got {card.input_channels}")
     return card
 
 

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from daemon.detect.encoding import encode
 from daemon.detect.priors import match_priors
 from daemon.geometry.rbox import normalize_rbox
+from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.recording import Recording
 from tools.labels.rbox_set import read_rbox_set
@@ -36,10 +37,13 @@ class RoiSample:
     source: str
     visible: np.ndarray
     """Share of each object's silhouette in view (1 where the labels do not say, as in ``.rbox`` sets)."""
+    height: np.ndarray | None = None
+    """Height above the board (S, S) float32 mm (:func:`roi_height_map`), loaded for height-channel models."""
 
 
-def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSample]:
-    """ROI samples of a recording's labelled frames, warped from the markers found in each frame."""
+def load_recording(path: Path, size: int, class_names: list[str], with_height: bool = False) -> list[RoiSample]:
+    """ROI samples of a recording's labelled frames, warped from the markers found in each frame (and their
+    height maps, if asked for)."""
     rec = Recording(path)
     detector = MarkerDetector(rec.info.board)
     scale = np.array([size / rec.info.roi_size_px] * 4 + [1.0])
@@ -49,7 +53,7 @@ def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSam
         if frame.objects is None:
             continue
         view = locate_roi(detector, frame.color, frame.K, rec.info.camera.dist, size)
-        if view is None:
+        if view is None or (with_height and view.pose is None):
             continue
         for o in frame.objects:
             if o.class_name not in class_names:
@@ -58,7 +62,8 @@ def load_recording(path: Path, size: int, class_names: list[str]) -> list[RoiSam
         out.append(RoiSample(warp_roi(frame.color, view.H, size), boxes,
                              np.array([class_names.index(o.class_name) + 1 for o in frame.objects], np.int64),
                              np.array([o.difficult for o in frame.objects], bool), f"{path}#{i}",
-                             np.array([o.visible_fraction for o in frame.objects], np.float64)))
+                             np.array([o.visible_fraction for o in frame.objects], np.float64),
+                             roi_height_map(frame.depth, view.H, frame.K, view.pose, size) if with_height else None))
     return out
 
 
@@ -101,15 +106,21 @@ def _scale_boxes(boxes: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return normalize_rbox(out)
 
 
-def load_datasets(paths: Sequence[Path], size: int, class_names: list[str] | None = None
-                  ) -> tuple[list[RoiSample], list[str]]:
-    """All samples of recordings and ``.rbox`` sets; class names in order of first appearance (or given)."""
+def load_datasets(paths: Sequence[Path], size: int, class_names: list[str] | None = None, *,
+                  with_height: bool = False) -> tuple[list[RoiSample], list[str]]:
+    """All samples of recordings and ``.rbox`` sets; class names in order of first appearance (or given).
+
+    ``with_height`` loads each ROI's height map too; only recordings have depth.
+    """
     names = list(class_names or [])
     samples: list[RoiSample] = []
     for p in paths:
         p = Path(p)
         if (p / "recording.json").is_file():
-            samples += load_recording(p, size, names)
+            samples += load_recording(p, size, names, with_height)
+        elif with_height:
+            raise ValueError(f"{p}: a .rbox image set has no depth; a model with the height channel trains on "
+                             "recordings")
         else:
             samples += load_rbox_images(p, size, names)
     if not samples:
@@ -165,15 +176,28 @@ def photometric(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def augment(rng: np.random.Generator, sample: RoiSample) -> tuple[np.ndarray, np.ndarray]:
-    """A randomly transformed copy of the sample's image and boxes."""
-    img, boxes = sample.image, sample.boxes
+def height_noise(rng: np.random.Generator, height: np.ndarray) -> np.ndarray:
+    """Depth changes between cameras and cells: spatial smoothing (a real D455 shows a pen as a 10–14 mm bump,
+    sharper in generated depth), an offset of the board plane and noise; invalid pixels (0) stay invalid."""
+    valid = height != 0
+    h = height
+    if rng.random() < 0.7:
+        h = cv2.GaussianBlur(h, (0, 0), rng.uniform(0.5, 2.5))
+    h = h + np.float32(rng.normal(0.0, 2.0)) + rng.normal(0.0, rng.uniform(0.0, 1.5), h.shape).astype(np.float32)
+    return np.where(valid, h, np.float32(0.0))
+
+
+def augment(rng: np.random.Generator, sample: RoiSample) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """A randomly transformed copy of the sample's image, height map (None without) and boxes."""
+    boxes = sample.boxes
+    img = sample.image if sample.height is None else np.dstack([sample.image.astype(np.float32), sample.height])
     img, boxes = rotate_quarter(img, boxes, int(rng.integers(4)))
     if rng.random() < 0.5:
         img, boxes = flip_horizontal(img, boxes)
     if rng.random() < 0.5:
         img, boxes = scale_shift(img, boxes, rng.uniform(0.9, 1.12), tuple(rng.uniform(-8, 8, 2)))
-    return photometric(rng, np.ascontiguousarray(img)), boxes
+    height = None if sample.height is None else height_noise(rng, np.ascontiguousarray(img[..., 3]))
+    return photometric(rng, np.ascontiguousarray(img[..., :3])), height, boxes
 
 
 MIN_VISIBLE = 0.5
@@ -197,9 +221,13 @@ def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, ignore: 
     return labels, loc
 
 
-def to_tensor_layout(images: list[np.ndarray]) -> np.ndarray:
-    """Stack BGR uint8 images into the network's NCHW float32 input (0..255; normalised inside the model)."""
-    return np.ascontiguousarray(np.stack(images).transpose(0, 3, 1, 2), dtype=np.float32)
+def to_tensor_layout(images: Sequence[np.ndarray], heights: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """Stack BGR images into the network's NCHW float32 input (0..255; normalised inside the model), with the
+    height maps (mm) as a fourth channel if given."""
+    x = np.stack(images).transpose(0, 3, 1, 2).astype(np.float32)
+    if heights is not None:
+        x = np.concatenate([x, np.stack(heights)[:, None].astype(np.float32)], axis=1)
+    return np.ascontiguousarray(x)
 
 
 def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[float], batch_size: int,
@@ -217,15 +245,17 @@ def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[fl
     def work() -> None:
         for chunk, seed in zip(chunks, seeds, strict=True):
             r = np.random.default_rng(int(seed))
-            imgs, labs, locs = [], [], []
+            imgs, heights, labs, locs = [], [], [], []
             for i in chunk:
                 s = samples[i]
-                img, boxes = augment(r, s) if train else (s.image, s.boxes)
+                img, height, boxes = augment(r, s) if train else (s.image, s.height, s.boxes)
                 lab, loc = targets(priors, boxes, s.classes, s.visible < min_visible, variances)
                 imgs.append(img)
+                heights.append(height)
                 labs.append(lab)
                 locs.append(loc)
-            q.put((to_tensor_layout(imgs), np.stack(labs), np.stack(locs)))
+            x = to_tensor_layout(imgs, None if heights[0] is None else heights)
+            q.put((x, np.stack(labs), np.stack(locs)))
         q.put(None)
 
     thread = threading.Thread(target=work, daemon=True)

@@ -18,7 +18,7 @@ import torch
 from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from daemon.detect.model_card import ModelCard, card_path, sha256_file, write_card
+from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, card_path, sha256_file, write_card
 from daemon.detect.priors import PriorConfig
 from tools.train.data import RoiSample, to_tensor_layout
 from tools.train.network import DRBoxNet
@@ -27,9 +27,10 @@ OPSET = 17
 
 
 def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
-    """Write the fp32 graph: input ``image`` (1, 3, S, S) BGR 0..255, outputs ``loc`` and ``conf``."""
+    """Write the fp32 graph: input ``image`` (1, C, S, S) BGR 0..255 (and height in mm if C = 4), outputs
+    ``loc`` and ``conf``."""
     model.eval()
-    dummy = torch.zeros(1, 3, size, size)
+    dummy = torch.zeros(1, model.in_channels, size, size)
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         # the TorchScript exporter is deprecated but needs no onnxscript, and exports this plain CNN exactly
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -40,14 +41,14 @@ def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
 
 
 class _RoiReader(CalibrationDataReader):
-    """Feeds calibration ROI images to the quantiser one at a time."""
+    """Feeds calibration network inputs (1, C, S, S) to the quantiser one at a time."""
 
-    def __init__(self, images: list[np.ndarray]) -> None:
-        self._it: Iterator[np.ndarray] = iter(images)
+    def __init__(self, inputs: list[np.ndarray]) -> None:
+        self._it: Iterator[np.ndarray] = iter(inputs)
 
     def get_next(self) -> dict[str, np.ndarray] | None:
-        img = next(self._it, None)
-        return None if img is None else {"image": to_tensor_layout([img])}
+        x = next(self._it, None)
+        return None if x is None else {"image": x}
 
 
 def quantize_int8(fp32_path: Path, int8_path: Path, calibration: list[np.ndarray]) -> None:
@@ -63,21 +64,24 @@ def quantize_int8(fp32_path: Path, int8_path: Path, calibration: list[np.ndarray
         int8_path.write_bytes(out.read_bytes())
 
 
-def calibration_images(samples: list[RoiSample], count: int, seed: int = 0) -> list[np.ndarray]:
-    """A reproducible random subset of ROI images for calibration."""
+def calibration_inputs(samples: list[RoiSample], count: int, seed: int = 0) -> list[np.ndarray]:
+    """Network inputs (1, C, S, S) of a reproducible random subset of ROI samples, for calibration."""
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(samples), size=min(count, len(samples)), replace=False)
-    return [samples[i].image for i in idx]
+    return [to_tensor_layout([samples[i].image], None if samples[i].height is None else [samples[i].height])
+            for i in idx]
 
 
 def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], score_threshold: float,
                 nms_iou: float) -> ModelCard:
     """Write the card of an exported ONNX file (sha256 of the file as written)."""
     cfg = meta["config"]
+    channels = int(meta.get("in_channels", 3))
     card = ModelCard(
         name=name, file=path.name, sha256=sha256_file(path), precision=precision,  # type: ignore[arg-type]
         backbone=meta["backbone"], priors=PriorConfig(**meta["priors"]), classes=list(meta["classes"]),
-        input_size_px=int(meta["priors"]["image_size"]), score_threshold=score_threshold, nms_iou=nms_iou,
+        input_size_px=int(meta["priors"]["image_size"]), input_channels=channels,
+        input_layout=INPUT_LAYOUTS[channels], score_threshold=score_threshold, nms_iou=nms_iou,
         gflops=round(float(meta["gflops"]), 3),
         training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],

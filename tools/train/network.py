@@ -15,6 +15,8 @@ from torch import nn
 
 BACKBONES = ("compact", "vgg16")
 INPUT_MEAN, INPUT_STD = 127.5, 64.0
+HEIGHT_MEAN_MM, HEIGHT_STD_MM = 50.0, 50.0
+"""Normalisation of the optional fourth input channel, height above the board (:mod:`daemon.height_map`)."""
 
 
 def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
@@ -26,10 +28,10 @@ def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
 class CompactBackbone(nn.Module):
     """~0.7 GFLOP at 300×300: plain 3×3 stages to stride 16, top-down fusion to stride 8 and 4."""
 
-    def __init__(self, width: int = 32) -> None:
+    def __init__(self, width: int = 32, in_channels: int = 3) -> None:
         super().__init__()
         w = width
-        self.stem = conv_bn(3, w // 2, stride=2)                                   # 150
+        self.stem = conv_bn(in_channels, w // 2, stride=2)                                  # 150
         self.s4 = nn.Sequential(conv_bn(w // 2, w, stride=2), conv_bn(w, w))        # 75
         self.s8 = nn.Sequential(conv_bn(w, 2 * w, stride=2), conv_bn(2 * w, 2 * w))  # 38
         self.s16 = nn.Sequential(conv_bn(2 * w, 3 * w, stride=2), conv_bn(3 * w, 3 * w), conv_bn(3 * w, 3 * w))  # 19
@@ -51,7 +53,7 @@ class CompactBackbone(nn.Module):
 class VGG16Backbone(nn.Module):
     """The paper's backbone: VGG16 to conv4_3; conv3_3 (stride 4) fused with upsampled conv4_3 (stride 8)."""
 
-    def __init__(self) -> None:
+    def __init__(self, in_channels: int = 3) -> None:
         super().__init__()
 
         def block(cin: int, cout: int, n: int) -> list[nn.Module]:
@@ -61,7 +63,7 @@ class VGG16Backbone(nn.Module):
             return layers
 
         pool = nn.MaxPool2d(2, 2, ceil_mode=True)
-        self.to_conv3_3 = nn.Sequential(*block(3, 64, 2), pool, *block(64, 128, 2), pool, *block(128, 256, 3))
+        self.to_conv3_3 = nn.Sequential(*block(in_channels, 64, 2), pool, *block(64, 128, 2), pool, *block(128, 256, 3))
         self.to_conv4_3 = nn.Sequential(nn.MaxPool2d(2, 2, ceil_mode=True), *block(256, 512, 3))
         self.lateral = nn.Conv2d(512, 256, 1)
         self.fuse = conv_bn(256, 256)
@@ -75,16 +77,28 @@ class VGG16Backbone(nn.Module):
 
 
 class DRBoxNet(nn.Module):
-    """Backbone + per-level heads; ``forward`` returns (offsets (B, P, 5), class logits (B, P, C + 1))."""
+    """Backbone + per-level heads; ``forward`` returns (offsets (B, P, 5), class logits (B, P, C + 1)).
+
+    ``in_channels`` is 3 (BGR) or 4 (BGR + height above the board, mm).
+    """
 
     def __init__(self, anchors_per_level: Sequence[int], num_classes: int = 1, backbone: str = "compact",
-                 width: int = 32) -> None:
+                 width: int = 32, in_channels: int = 3) -> None:
         super().__init__()
         if backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {backbone!r} (choose from {', '.join(BACKBONES)})")
         if len(anchors_per_level) != 2:
             raise ValueError("the DRBox-v2 heads sit on two feature maps (strides 4 and 8)")
-        self.backbone = CompactBackbone(width) if backbone == "compact" else VGG16Backbone()
+        if in_channels not in (3, 4):
+            raise ValueError(f"in_channels must be 3 (BGR) or 4 (BGR + height), got {in_channels}")
+        self.in_channels = in_channels
+        self.backbone = (CompactBackbone(width, in_channels) if backbone == "compact"
+                         else VGG16Backbone(in_channels))
+        mean = [INPUT_MEAN] * 3 + [HEIGHT_MEAN_MM] * (in_channels - 3)
+        std = [INPUT_STD] * 3 + [HEIGHT_STD_MM] * (in_channels - 3)
+        # not in the state dict, so checkpoints of either kind load as before
+        self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
         self.num_classes = num_classes
         self.anchors = tuple(anchors_per_level)
         self.loc = nn.ModuleList(nn.Conv2d(c, a * 5, 3 if backbone == "vgg16" else 1, padding="same")
@@ -97,8 +111,9 @@ class DRBoxNet(nn.Module):
                 head.bias.view(-1, num_classes + 1)[:, 0] = 4.0
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x``: BGR images (B, 3, S, S) with values 0..255; normalised here so the ONNX graph takes raw pixels."""
-        feats = self.backbone((x - INPUT_MEAN) / INPUT_STD)
+        """``x``: BGR images (B, 3, S, S) with values 0..255, plus the height in mm as a fourth channel if the
+        model takes it; normalised here so the ONNX graph takes raw pixels and millimetres."""
+        feats = self.backbone((x - self.mean) / self.std)
         b = x.shape[0]
         locs = [h(f).permute(0, 2, 3, 1).reshape(b, -1, 5) for h, f in zip(self.loc, feats, strict=True)]
         confs = [h(f).permute(0, 2, 3, 1).reshape(b, -1, self.num_classes + 1)
@@ -106,7 +121,7 @@ class DRBoxNet(nn.Module):
         return torch.cat(locs, dim=1), torch.cat(confs, dim=1)
 
 
-def count_macs(model: nn.Module, size: int = 300) -> int:
+def count_macs(model: DRBoxNet, size: int = 300) -> int:
     """Multiply-accumulates of one forward pass at ``size``×``size`` (convolutions only: they are >99 %)."""
     total = 0
 
@@ -118,7 +133,7 @@ def count_macs(model: nn.Module, size: int = 300) -> int:
     was_training = model.training
     model.eval()
     with torch.no_grad():
-        model(torch.zeros(1, 3, size, size))
+        model(torch.zeros(1, model.in_channels, size, size))
     model.train(was_training)
     for h in handles:
         h.remove()

@@ -48,6 +48,8 @@ class TrainConfig:
     """Stop after the epoch during which this much time has passed (the schedule still decays to the end)."""
     min_visible: float = MIN_VISIBLE
     """Objects less visible than this are ignored in training (neither positive nor background)."""
+    height_channel: bool = False
+    """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     command: str = ""
 
 
@@ -126,15 +128,15 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     size = cfg.priors.image_size
-    samples, classes = load_datasets([Path(p) for p in cfg.data], size)
+    samples, classes = load_datasets([Path(p) for p in cfg.data], size, with_height=cfg.height_channel)
     if cfg.val:
         train_set = samples
-        val_set, classes = load_datasets([Path(p) for p in cfg.val], size, classes)
+        val_set, classes = load_datasets([Path(p) for p in cfg.val], size, classes, with_height=cfg.height_channel)
     else:
         train_set, val_set = split(samples, cfg.val_fraction, rng)
     priors = make_priors(cfg.priors)
     per_level = [len(level) * len(cfg.priors.angles()) for level in cfg.priors.sizes]
-    model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width)
+    model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width, 4 if cfg.height_channel else 3)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = (len(train_set) + cfg.batch_size - 1) // cfg.batch_size
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
@@ -183,6 +185,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
         payload = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                    "epoch": epoch, "best_ap": best_ap, "history": [asdict(h) for h in history],
                    "classes": classes, "priors": asdict(cfg.priors), "backbone": cfg.backbone, "width": cfg.width,
+                   "in_channels": model.in_channels,
                    "config": asdict(cfg), "gflops": gflops, "train_seconds": time.monotonic() - began}
         _save(out / "last.pt", payload)
         if improved:
@@ -201,15 +204,17 @@ def load_checkpoint(path: str | Path) -> tuple[DRBoxNet, dict[str, Any]]:
     ck = torch.load(path, weights_only=False, map_location="cpu")
     priors = PriorConfig(**ck["priors"])
     per_level = [len(level) * len(priors.angles()) for level in priors.sizes]
-    model = DRBoxNet(per_level, len(ck["classes"]), ck["backbone"], ck["width"])
+    model = DRBoxNet(per_level, len(ck["classes"]), ck["backbone"], ck["width"],
+                     ck.get("in_channels", 3))  # checkpoints from before the height channel have 3
     model.load_state_dict(ck["model"])
     model.eval()
     return model, {k: v for k, v in ck.items() if k not in ("model", "optimizer", "scheduler")}
 
 
-def predict(model: DRBoxNet, roi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Raw outputs of the PyTorch model for one ROI (as the ONNX model would give them)."""
+def predict(model: DRBoxNet, roi: np.ndarray, height: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw outputs of the PyTorch model for one ROI and its height map if the model takes one (as the ONNX
+    model would give them)."""
     with torch.no_grad():
-        loc, conf = model(torch.from_numpy(to_tensor_layout([roi])))
+        loc, conf = model(torch.from_numpy(to_tensor_layout([roi], None if height is None else [height])))
     return loc[0].numpy(), conf[0].numpy()
 
