@@ -38,6 +38,68 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "int8": root / "models" / "tiny.int8.onnx"}
 
 
+@pytest.fixture(scope="module")
+def tiny_height(tiny: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The tiny recipe with the height channel, 2 epochs, exported fp32 + int8."""
+    root = tmp_path_factory.mktemp("height")
+    cfg = TrainConfig(data=[str(tiny["data"])], out=str(root / "run"), width=8, epochs=2, batch_size=4, lr=3e-3,
+                      val_fraction=0.2, seed=1, height_channel=True)
+    best = train(cfg)
+    assert cli(["export", "--checkpoint", str(best), "--out", str(root / "models" / "tiny"), "--calib",
+                str(tiny["data"]), "--calib-images", "8"]) == 0
+    return {"best": best, "fp32": root / "models" / "tiny.onnx", "int8": root / "models" / "tiny.int8.onnx"}
+
+
+def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str, Path],
+                                                                  tiny_height: dict[str, Path]) -> None:
+    from daemon.height_map import roi_height_map
+    from daemon.markers import MarkerDetector, locate_roi, warp_roi
+    from daemon.perception import Perception
+    from daemon.recording import Recording
+
+    rec = Recording(tiny["data"])
+    frame = rec.read(rec.indices[0])
+    view = locate_roi(MarkerDetector(rec.info.board), frame.color, frame.K, rec.info.camera.dist, 300)
+    roi, height = warp_roi(frame.color, view.H, 300), roi_height_map(frame.depth, view.H, frame.K, view.pose, 300)
+    model, meta = load_checkpoint(tiny_height["best"])
+    assert meta["in_channels"] == 4
+    fp32, int8 = Detector(tiny_height["fp32"], score_threshold=0.05), Detector(tiny_height["int8"])
+    assert fp32.takes_height and int8.card.input_channels == 4 and "height" in int8.card.input_layout
+    loc_t, conf_t = predict(model, roi, height)
+    loc_o, conf_o = fp32.infer(roi, height)
+    np.testing.assert_allclose(loc_o, loc_t, atol=1e-3)
+    np.testing.assert_allclose(conf_o, conf_t, atol=1e-3)
+    _, flat_c = fp32.infer(roi, np.zeros_like(height))
+    assert np.abs(flat_c - conf_o).max() > 1e-3  # the height does reach the network
+    with pytest.raises(ValueError, match="needs the ROI height map"):
+        int8.infer(roi)
+    with pytest.raises(ValueError, match="takes no height map"):
+        Detector(tiny["fp32"]).infer(roi, height)
+    # the perception cycle feeds the height map itself
+    result = Perception(rec.info.board, fp32, dist=rec.info.camera.dist).process(frame.color, frame.depth, frame.K)
+    expected = fp32.decode(loc_o, conf_o)
+    assert len(result.detections) == len(expected)
+    np.testing.assert_allclose(result.detections.scores, expected.scores)
+
+
+def test_height_channel_cards_and_data_are_checked(tiny_height: dict[str, Path], tmp_path: Path) -> None:
+    from tools.train.data import load_datasets
+
+    model = _copy_model(tiny_height["fp32"], tmp_path / "a")
+    card = json.loads(card_path(model).read_text())
+    card["input_channels"] = 5
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="input_channels: expected 3"):
+        Detector(model)
+    card["input_channels"] = 3
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"input shape .* is not \[1, 3, 300, 300\]"):
+        Detector(model)
+    (tmp_path / "set").mkdir()
+    with pytest.raises(ValueError, match="has no depth"):
+        load_datasets([tmp_path / "set"], 300, with_height=True)
+
+
 def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) -> None:
     history = json.loads((tiny["run"] / "history.json").read_text())
     assert len(history) == 3
@@ -60,7 +122,7 @@ def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
 
     graph = onnx.load(str(tiny["int8"])).graph
     assert sum(n.op_type == "QuantizeLinear" for n in graph.node) > 5
-    weights = [i for i in graph.initializer if len(i.dims) == 4]
+    weights = [i for i in graph.initializer if len(i.dims) == 4 and i.dims[0] > 1]  # not the (1, C, 1, 1) mean
     assert weights and all(w.data_type == onnx.TensorProto.INT8 for w in weights)  # per-channel int8 weights
     loc_q, conf_q = int8.infer(roi)
     assert loc_q.shape == loc_o.shape and conf_q.shape == conf_o.shape
