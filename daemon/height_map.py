@@ -21,14 +21,14 @@ def roi_height_map(depth_mm: np.ndarray, H: np.ndarray, K: np.ndarray, pose: Boa
     the factor r₃·K⁻¹p / p_z is a ratio of two linear functions of (u, v), so no pixel is back-projected.
     Depth is sampled nearest-neighbour: interpolating across a part's edge would invent heights.
     """
-    z = cv2.warpPerspective(depth_mm, H, (size_px, size_px), flags=cv2.INTER_NEAREST).astype(np.float32)
+    raw = cv2.warpPerspective(depth_mm, H, (size_px, size_px), flags=cv2.INTER_NEAREST)
     H_inv = np.linalg.inv(H)
     r3 = pose.R[:, 2]
-    num = r3 @ np.linalg.inv(K) @ H_inv  # (3,): r₃·K⁻¹·H⁻¹
-    den = H_inv[2]
-    u = np.arange(size_px, dtype=np.float64)
-    ratio = ((num[0] * u[None, :] + num[1] * u[:, None] + num[2])
-             / (den[0] * u[None, :] + den[1] * u[:, None] + den[2])).astype(np.float32)
-    height = np.float32(r3 @ pose.t) - z * ratio
-    height[z <= 0] = 0.0
+    num = (r3 @ np.linalg.inv(K) @ H_inv).astype(np.float32)  # r₃·K⁻¹·H⁻¹
+    den = H_inv[2].astype(np.float32)
+    u = np.arange(size_px, dtype=np.float32)
+    ratio = (num[0] * u + (num[1] * u + num[2])[:, None]) / (den[0] * u + (den[1] * u + den[2])[:, None])
+    height = raw.astype(np.float32)
+    np.multiply(height, ratio, out=height)
+    np.subtract(np.float32(r3 @ pose.t), height, out=height, where=raw > 0)  # invalid depth stays 0
     return height
