@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from daemon.geometry.rbox import rbox_to_corners
-from tools.train.data import RoiSample, augment, flip_horizontal, rotate_quarter, to_tensor_layout
+from tools.train.data import RoiSample, augment, batches, flip_horizontal, rotate_quarter, to_tensor_layout
 
 S = 300
 PEN = np.array([[110.0, 140.0, 80.0, 18.0, 27.0], [200.0, 90.0, 74.0, 17.0, 118.0]])
@@ -64,3 +64,18 @@ def test_augment_without_a_height_map_gives_none() -> None:
     s.height = None
     img, height, _ = augment(np.random.default_rng(0), s)
     assert height is None and to_tensor_layout([img]).shape == (1, 3, S, S)
+
+
+def test_hidden_objects_are_ignored_or_background_as_asked() -> None:
+    from daemon.detect.encoding import VARIANCES
+    from daemon.detect.priors import PriorConfig, make_priors, match_priors
+
+    s = _sample()
+    s.visible = np.array([1.0, 0.2])
+    priors = make_priors(PriorConfig.shipped())
+    own = [match_priors(priors, PEN[k:k + 1])[0] == 0 for k in range(2)]  # each box's priors on its own
+    for below, hidden_label in ((0.0, -1), (0.3, 0)):
+        _, labels, _ = next(batches([s], priors, VARIANCES, 1, np.random.default_rng(0), train=False,
+                                    background_below=below))
+        assert np.all(labels[0, own[0]] == 1)  # the visible pen stays positive
+        assert np.all(labels[0, own[1]] == hidden_label)  # the 20 % visible one: ignored, or background

@@ -28,6 +28,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this budget")
     parser.add_argument("--min-visible", type=float, default=MIN_VISIBLE,
                         help=f"train objects at least this visible as positives, ignore the rest ({MIN_VISIBLE})")
+    parser.add_argument("--background-below", type=float, default=0.0,
+                        help="train objects less visible than this as background (default 0: ignore them all)")
     parser.add_argument("--height-channel", action="store_true",
                         help="also feed the ROI's height above the board (from depth; recordings only)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
@@ -40,10 +42,15 @@ def main(args: argparse.Namespace) -> int:
     except ImportError as e:
         print(f"error: training needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
         return 1
+    if not 0.0 <= args.background_below <= args.min_visible:
+        print(f"error: --background-below must lie in 0 .. --min-visible ({args.min_visible}), got "
+              f"{args.background_below}", file=sys.stderr)
+        return 2
     cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
                       priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
-                      min_visible=args.min_visible, height_channel=args.height_channel,
+                      min_visible=args.min_visible, background_below=args.background_below,
+                      height_channel=args.height_channel,
                       command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:
         train(cfg, resume=args.resume)

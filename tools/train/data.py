@@ -231,11 +231,12 @@ def to_tensor_layout(images: Sequence[np.ndarray], heights: Sequence[np.ndarray]
 
 
 def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[float], batch_size: int,
-            rng: np.random.Generator, *, train: bool = True, prefetch: int = 3, min_visible: float = MIN_VISIBLE
-            ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+            rng: np.random.Generator, *, train: bool = True, prefetch: int = 3, min_visible: float = MIN_VISIBLE,
+            background_below: float = 0.0) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(images, labels, loc targets) batches, prepared in a background thread while the network trains.
 
-    Objects less visible than ``min_visible`` are ignored (neither positive nor background).
+    Objects less visible than ``min_visible`` are ignored (neither positive nor background), those less visible
+    than ``background_below`` (< ``min_visible``) are left out of the labels, so their priors learn background.
     """
     order = rng.permutation(len(samples)) if train else np.arange(len(samples))
     chunks = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
@@ -249,7 +250,9 @@ def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[fl
             for i in chunk:
                 s = samples[i]
                 img, height, boxes = augment(r, s) if train else (s.image, s.height, s.boxes)
-                lab, loc = targets(priors, boxes, s.classes, s.visible < min_visible, variances)
+                labelled = s.visible >= background_below
+                lab, loc = targets(priors, boxes[labelled], s.classes[labelled], s.visible[labelled] < min_visible,
+                                   variances)
                 imgs.append(img)
                 heights.append(height)
                 labs.append(lab)

@@ -48,6 +48,8 @@ class TrainConfig:
     """Stop after the epoch during which this much time has passed (the schedule still decays to the end)."""
     min_visible: float = MIN_VISIBLE
     """Objects less visible than this are ignored in training (neither positive nor background)."""
+    background_below: float = 0.0
+    """Objects less visible than this are trained as background: a part almost wholly under others is no pick."""
     height_channel: bool = False
     """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     command: str = ""
@@ -78,7 +80,8 @@ def split(samples: list[RoiSample], fraction: float, rng: np.random.Generator) -
 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
-                  score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE) -> tuple[float, float, float, float]:
+                  score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE, background_below: float = 0.0
+                  ) -> tuple[float, float, float, float]:
     """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
     model.eval()
     frames: list[EvalFrame] = []
@@ -86,7 +89,7 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
     n = 0
     with torch.no_grad():
         for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
-                                          train=False, min_visible=min_visible):
+                                          train=False, min_visible=min_visible, background_below=background_below):
             loc_p, conf_p = model(torch.from_numpy(imgs))
             c, loc_l = multibox_loss(loc_p, conf_p, torch.from_numpy(locs), torch.from_numpy(labels))
             conf_sum += float(c) * len(imgs)
@@ -161,7 +164,8 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
         t0 = time.monotonic()
         sums = np.zeros(2)
         seen = 0
-        bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng, min_visible=cfg.min_visible),
+        bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng, min_visible=cfg.min_visible,
+                           background_below=cfg.background_below),
                    total=steps_per_epoch,
                    desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
         for imgs, labels, locs in bar:
@@ -175,7 +179,8 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             sums += (conf_l.item() * len(imgs), loc_l.item() * len(imgs))
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
-        vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors)
+        vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
+                                           background_below=cfg.background_below)
         stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
         history.append(stats)
         print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
