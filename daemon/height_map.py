@@ -28,7 +28,7 @@ def roi_height_map(depth_mm: np.ndarray, H: np.ndarray, K: np.ndarray, pose: Boa
     den = H_inv[2].astype(np.float32)
     u = np.arange(size_px, dtype=np.float32)
     ratio = (num[0] * u + (num[1] * u + num[2])[:, None]) / (den[0] * u + (den[1] * u + den[2])[:, None])
-    height = raw.astype(np.float32)
-    np.multiply(height, ratio, out=height)
-    np.subtract(np.float32(r3 @ pose.t), height, out=height, where=raw > 0)  # invalid depth stays 0
+    z = raw.astype(np.float32)
+    height = np.float32(r3 @ pose.t) - z * ratio
+    np.multiply(height, z > 0, out=height)  # invalid depth is 0 (a masked subtract costs three times more)
     return height
