@@ -9,13 +9,14 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+
+from tools.reliability.daemon_proc import free_port  # noqa: F401  (the tests' one way to pick a port)
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 SHARED_REAL = PROJECT_ROOT.parent / "shared" / "real"
@@ -58,13 +59,6 @@ def require_tool() -> Callable[[str], str]:
         return str(found)
 
     return require
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now (the kernel picks it)."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def sigterm(proc: subprocess.Popen[str], timeout_s: float = 10.0) -> tuple[int, float, str]:

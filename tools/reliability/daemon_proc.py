@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import random
 import re
 import resource
 import signal
@@ -31,11 +32,31 @@ PROBLEM = re.compile(r"^(WARNING|ERROR|CRITICAL)\b|^Traceback ")
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for outgoing connections' local ports (Linux; the usual default elsewhere)."""
+    try:
+        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(low), int(high)
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port free on 127.0.0.1 now, outside the ephemeral range.
+
+    A port the kernel hands out for ``bind(0)`` comes from the range it also gives outgoing connections, so a
+    client connecting elsewhere in the meantime (a PLC, an HTTP request) can take it before the daemon binds it.
+    """
+    low, high = _ephemeral_range()
+    candidates = list(range(20000, min(low, 32768))) or list(range(high + 1, 65536))
+    for port in random.sample(candidates, min(200, len(candidates))):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free loopback port outside the ephemeral range")
 
 
 def to_toml(data: Mapping[str, Any]) -> str:
