@@ -85,16 +85,9 @@ def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str
 def test_height_channel_cards_and_data_are_checked(tiny_height: dict[str, Path], tmp_path: Path) -> None:
     from tools.train.data import load_datasets
 
-    model = _copy_model(tiny_height["fp32"], tmp_path / "a")
-    card = json.loads(card_path(model).read_text())
-    card["input_channels"] = 5
-    card_path(model).write_text(json.dumps(card))
-    with pytest.raises(ModelError, match="input_channels: expected 3"):
-        Detector(model)
-    card["input_channels"] = 3
-    card_path(model).write_text(json.dumps(card))
-    with pytest.raises(ModelError, match=r"input shape .* is not \[1, 3, 300, 300\]"):
-        Detector(model)
+    _refused_with_card(tiny_height["fp32"], tmp_path / "a", "input_channels: expected 3", input_channels=5)
+    _refused_with_card(tiny_height["fp32"], tmp_path / "b", r"input shape .* is not \[1, 3, 300, 300\]",
+                       input_channels=3)
     (tmp_path / "set").mkdir()
     with pytest.raises(ValueError, match="has no depth"):
         load_datasets([tmp_path / "set"], 300, with_height=True)
@@ -136,6 +129,16 @@ def _copy_model(src: Path, dst: Path) -> Path:
     return dst / src.name
 
 
+def _refused_with_card(src: Path, folder: Path, match: str, **edits: object) -> None:
+    """A copy of the model whose card has ``edits`` is refused at load time with ``match`` in the message."""
+    model = _copy_model(src, folder)
+    card = json.loads(card_path(model).read_text())
+    card.update(edits)
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=match):
+        Detector(model)
+
+
 def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="model file missing"):
         Detector(tmp_path / "none.onnx")
@@ -167,12 +170,7 @@ def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> No
     card_path(model).write_text(json.dumps(card))
     with pytest.raises(ModelError, match="colour: unknown key"):
         Detector(model)
-    model = _copy_model(tiny["fp32"], tmp_path / "d")
-    card = json.loads(card_path(model).read_text())
-    card["input_size_px"] = 320
-    card_path(model).write_text(json.dumps(card))
-    with pytest.raises(ModelError, match="input shape"):
-        Detector(model)
+    _refused_with_card(tiny["fp32"], tmp_path / "d", "input shape", input_size_px=320)
 
 
 def test_postprocess_recovers_boxes_from_ideal_outputs() -> None:
