@@ -2,9 +2,9 @@
 
 markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
 → decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection; each stage
-timed. With a commissioning baseline the
-markers are also checked for drift: moved markers, or fewer than two agreeing, stop the cycle before
-detection; hidden markers with the visible ones agreeing use the baseline's homography.
+timed. With a commissioning baseline the markers are also checked for drift: moved markers, or fewer than two
+agreeing, stop the cycle before detection; hidden markers with the visible ones agreeing use the baseline's
+homography.
 """
 
 from __future__ import annotations
