@@ -45,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:
         samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]),
-                                   with_height=meta.get("in_channels", 3) == 4)
+                                   with_height=meta["in_channels"] == 4)
         int8 = out.with_name(out.name + ".int8.onnx")
         quantize_int8(fp32, int8, calibration_inputs(samples, args.calib_images))
         write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, score_threshold=args.score_threshold,

@@ -76,7 +76,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
                 nms_iou: float) -> ModelCard:
     """Write the card of an exported ONNX file (sha256 of the file as written)."""
     cfg = meta["config"]
-    channels = int(meta.get("in_channels", 3))
+    channels = int(meta["in_channels"])
     card = ModelCard(
         name=name, file=path.name, sha256=sha256_file(path), precision=precision,  # type: ignore[arg-type]
         backbone=meta["backbone"], priors=PriorConfig(**meta["priors"]), classes=list(meta["classes"]),

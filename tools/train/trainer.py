@@ -213,7 +213,8 @@ def load_checkpoint(path: str | Path) -> tuple[DRBoxNet, dict[str, Any]]:
                      ck.get("in_channels", 3))  # checkpoints from before the height channel have 3
     model.load_state_dict(ck["model"])
     model.eval()
-    return model, {k: v for k, v in ck.items() if k not in ("model", "optimizer", "scheduler")}
+    meta = {k: v for k, v in ck.items() if k not in ("model", "optimizer", "scheduler")}
+    return model, {**meta, "in_channels": model.in_channels}
 
 
 def predict(model: DRBoxNet, roi: np.ndarray, height: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
