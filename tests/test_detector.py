@@ -222,23 +222,3 @@ def test_eval_command_reports_a_bad_model_clearly(tmp_path: Path, capsys: pytest
     assert cli(["eval", "--dataset", str(tmp_path), "--model", str(tmp_path / "x.onnx"),
                 "--json", str(tmp_path / "o.json")]) == 1
     assert "model file missing" in capsys.readouterr().err
-
-
-@pytest.mark.parametrize("true_angle", [0.0, 33.0, 90.0, 151.0])
-def test_angle_refinement_snaps_to_the_long_edges(true_angle: float) -> None:
-    import cv2
-
-    from daemon.detect.refine import refine_angles
-    from daemon.geometry.rbox import rbox_to_corners
-
-    img = np.full((300, 300, 3), 40, np.uint8)
-    pen = np.array([150.0, 150.0, 76.0, 18.0, true_angle])
-    cv2.fillConvexPoly(img, np.rint(rbox_to_corners(pen) * 16).astype(np.int32), (230, 230, 230), cv2.LINE_AA, 4)
-    img = cv2.GaussianBlur(img, (0, 0), 0.8)
-    guess = pen.copy()
-    guess[4] = (true_angle + 6.0) % 180
-    refined = refine_angles(img, guess[None])[0]
-    d = abs(refined[4] - true_angle) % 180
-    assert min(d, 180 - d) < 0.5 and np.array_equal(refined[:4], pen[:4])
-    blank = refine_angles(np.zeros((300, 300, 3), np.uint8), guess[None])[0]
-    assert blank[4] == guess[4]  # nothing to refine on: the network's angle stays

@@ -1,65 +1,122 @@
-"""Angle refinement of detected boxes from the image edges: the long edges of a part fix its axis more finely
-than the network's tan-offset regression does (shipped model, second validation set: mean yaw error of the
-poses 1.60° → 1.48°).
+"""Angle refinement of detected boxes by calipers along their long edges: a part's straight edges fix its axis
+more finely than the network's tan-offset regression does.
 
-In each box (slightly widened, to include its edges) the image gradients whose direction is within a window
-of the box's edge normal are averaged as doubled angles, weighted by squared magnitude; the box's angle
-becomes perpendicular to that mean normal. Caps, print and the neighbours' edges across the axis fall outside
-the window. The gradients are Scharr's: Sobel's 3×3 orientations lean toward the pixel axes, which biased the
-angles of generated pens by up to ±0.4° depending on their direction (error from the true boxes 0.64° → 0.55°).
+Along each long edge of a box, intensity profiles are sampled across the edge (a caliper, as in industrial
+measuring tools); the strongest step in each profile is the edge there, to a sub-pixel. A straight line is fitted
+to each edge's points robustly (Theil–Sen, then the points within a pixel of it), so where a neighbour covers
+part of the edge, or its own edge runs through the profile, those points fall out instead of pulling the line
+along. The box turns onto the slope the inliers of both edges share.
+
+Second validation set, mean angle error of the matched boxes: shipped model 1.57° from the network, 1.43° with
+the earlier structure-tensor refinement (the mean gradient direction in the box, which a covering neighbour's
+edges pull over), 0.94° with the calipers; height-channel model 1.20° → 1.29° → 0.74°.
 """
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 
-from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
-from daemon.geometry.rbox import rbox_to_corners
+SPAN = 0.48
+"""The calipers cover ±this share of the box's length about its centre."""
+CALIPERS = 40
+"""Calipers per long edge (about every 2 px along a pen)."""
+REACH = 0.18
+"""Each profile reaches ±this share of the box's width across the box's edge line."""
+SAMPLES = 15
+"""Samples per profile (about every half pixel across a pen's edge)."""
+MIN_STEP = 16.0
+"""Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch)."""
+INLIER_PX = 1.0
+"""Edge points within this of an edge's robust line are its inliers."""
+MIN_INLIERS = 6
+MIN_INLIER_SPAN = 0.3
+"""An edge is used if its inliers are at least this many and cover at least this share of the box's length."""
+MAX_TURN_DEG = 10.0
+"""A larger correction is the edge of something else: the network's angle stays."""
 
-WINDOW_DEG = 20.0
-WIDEN = 1.1
-MIN_WEIGHT = 1.6e4
-"""Below this summed squared Scharr gradient (a blank region) the network's angle is kept."""
+_PAIRS = np.triu_indices(CALIPERS, 1)
 
 
-def refine_angles(roi: np.ndarray, boxes: np.ndarray, *, window_deg: float = WINDOW_DEG, widen: float = WIDEN
-                  ) -> np.ndarray:
-    """Copy of ``boxes`` (N, 5, ROI px) with each angle moved to the dominant long-edge direction nearby."""
+def refine_angles(roi: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Copy of ``boxes`` (N, 5, ROI px) with each angle turned onto its long edges where both or one are clear."""
     out = np.array(boxes, dtype=np.float64).reshape(-1, 5)
     if not len(out):
         return out
-    gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY).astype(np.float32) if roi.ndim == 3 else roi.astype(np.float32)
-    gx = cv2.Scharr(gray, cv2.CV_32F, 1, 0)
-    gy = cv2.Scharr(gray, cv2.CV_32F, 0, 1)
-    cos_window = math.cos(math.radians(2.0 * window_deg))
-    regions = out.copy()
-    regions[:, 3] *= widen
-    for k, quad in enumerate(rbox_to_corners(regions)):
-        window = quad_window(quad, gray.shape)
-        if window is None:
-            continue
-        x0, y0, x1, y1 = window
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        fill_quad(mask, quad, (x0, y0))
-        xs, ys = mask_pixels(mask)
-        if not len(xs):
-            continue
-        ax, ay = gx[ys + y0, xs + x0], gy[ys + y0, xs + x0]
-        # |g|²·e^{2iθ} = (gx² − gy²) + i·2·gx·gy: doubled gradient angles weighted by |g|², no trigonometry
-        xx, yy = ax * ax, ay * ay
-        a, b, m = xx - yy, 2.0 * ax * ay, xx + yy
-        # with y pointing down, the long edges' normal of a box at CCW angle a points at 90° − a
-        normal = math.radians(90.0 - out[k, 4])
-        c, s = math.cos(2.0 * normal), math.sin(2.0 * normal)
-        # the gradient turned by −normal: within ±window of the normal iff cos(2·(θ − normal)) > cos(2·window)
-        turned_re = a * c + b * s
-        near = turned_re > cos_window * m
-        if float(m @ near) < MIN_WEIGHT:
-            continue
-        turned_im = b[near] * c - a[near] * s
-        mean_normal = normal + 0.5 * math.atan2(float(turned_im.sum()), float(turned_re @ near))
-        out[k, 4] = (90.0 - math.degrees(mean_normal)) % 180.0
+    gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY) if roi.ndim == 3 else roi
+    s, t, found = edge_points(gray.astype(np.float32), out)
+    slope, usable = common_slope(s, t, found, out[:, 2])
+    turn = np.degrees(np.arctan(slope))
+    ok = usable & (np.abs(turn) <= MAX_TURN_DEG)
+    # an edge line t = c + slope·s runs along u + slope·v: the box turns by −atan(slope) (angles CCW, y down)
+    out[ok, 4] = (out[ok, 4] - turn[ok]) % 180.0
     return out
+
+
+def edge_points(gray: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge points of each box's two long edges: axis positions ``s`` (N, CALIPERS) and, per edge (N, 2,
+    CALIPERS), the edge's offset ``t`` across the axis (along v, px) and whether a step was found there.
+
+    Box frame: u = (cos a, −sin a) along the box, v = (sin a, cos a) across it; edge 0 lies at t ≈ −w/2, edge 1
+    at t ≈ +w/2.
+    """
+    a = np.deg2rad(boxes[:, 4])
+    u = np.stack([np.cos(a), -np.sin(a)], axis=1)
+    v = np.stack([np.sin(a), np.cos(a)], axis=1)
+    s = np.linspace(-SPAN, SPAN, CALIPERS) * boxes[:, 2:3]  # (N, C)
+    reach = REACH * boxes[:, 3]
+    across = np.linspace(-1.0, 1.0, SAMPLES)[None, :] * reach[:, None]  # (N, D), from inside to outside
+    side = np.array([-1.0, 1.0])
+    t = side[None, :, None] * (boxes[:, 3, None, None] / 2 + across[:, None, :])  # (N, 2, D), offsets along v
+    pts = (boxes[:, None, None, None, :2] + s[:, None, :, None, None] * u[:, None, None, None, :]
+           + t[:, :, None, :, None] * v[:, None, None, None, :])  # (N, 2, C, D, 2)
+    n = len(boxes)
+    flat = pts.reshape(n * 2 * CALIPERS, SAMPLES, 2).astype(np.float32)
+    profile = cv2.remap(gray, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    step = np.abs(np.diff(profile, axis=1))  # (P, D − 1): the step between neighbouring samples
+    j = np.clip(np.argmax(step, axis=1), 1, SAMPLES - 3)
+    rows = np.arange(len(step))
+    y0, y1, y2 = step[rows, j - 1], step[rows, j], step[rows, j + 1]
+    curve = y0 - 2.0 * y1 + y2
+    peak = np.divide(0.5 * (y0 - y2), curve, out=np.zeros_like(curve), where=curve < -1e-6)
+    at = j + 0.5 + np.clip(peak, -0.5, 0.5)  # sub-sample position of the strongest step, in samples
+    pitch = np.repeat(2.0 * reach / (SAMPLES - 1), 2 * CALIPERS)
+    strong = (y1 >= step.max(axis=1)) & (y1 / pitch >= MIN_STEP)
+    offset = (-1.0 + at * 2.0 / (SAMPLES - 1)) * np.repeat(reach, 2 * CALIPERS)  # outward of the edge line
+    edge_t = np.repeat(side[None, :], n, 0)[..., None] * (boxes[:, 3, None, None] / 2
+                                                           + offset.reshape(n, 2, CALIPERS))
+    return s, edge_t, strong.reshape(n, 2, CALIPERS)
+
+
+def common_slope(s: np.ndarray, t: np.ndarray, found: np.ndarray, length: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The slope dt/ds the two edges' inliers share (least squares about each edge's own mean), per box, and
+    whether any edge qualified (enough inliers over enough of the length)."""
+    n = len(s)
+    ss = np.broadcast_to(s[:, None, :], t.shape)
+    i, k = _PAIRS
+    enough = np.count_nonzero(found, axis=2) >= MIN_INLIERS
+    slope0 = _median_where((t[..., k] - t[..., i]) / (ss[..., k] - ss[..., i]), found[..., i] & found[..., k])
+    rest = t - slope0[..., None] * ss
+    level = _median_where(rest, found)
+    inlier = found & (np.abs(rest - level[..., None]) < INLIER_PX)
+    covered = np.where(inlier, ss, -np.inf).max(axis=2) - np.where(inlier, ss, np.inf).min(axis=2)
+    edge_ok = enough & (np.count_nonzero(inlier, axis=2) >= MIN_INLIERS) & (covered >= MIN_INLIER_SPAN
+                                                                           * length[:, None])
+    w = inlier & edge_ok[..., None]
+    count = np.maximum(np.count_nonzero(w, axis=2), 1)
+    ds = np.where(w, ss - (np.where(w, ss, 0.0).sum(axis=2) / count)[..., None], 0.0)
+    dt = np.where(w, t - (np.where(w, t, 0.0).sum(axis=2) / count)[..., None], 0.0)
+    num, den = (ds * dt).sum(axis=(1, 2)), (ds * ds).sum(axis=(1, 2))
+    usable = edge_ok.any(axis=1) & (den > 0)
+    return np.divide(num, den, out=np.zeros(n), where=usable), usable
+
+
+def _median_where(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Median over the last axis of the ``valid`` entries (0 where there are none), one sort for all rows
+    (``np.nanmedian`` loops over the rows)."""
+    n = np.count_nonzero(valid, axis=-1)
+    ordered = np.sort(np.where(valid, x, np.inf), axis=-1)
+    lo = np.take_along_axis(ordered, np.maximum(n - 1, 0)[..., None] // 2, axis=-1)[..., 0]
+    hi = np.take_along_axis(ordered, (n // 2)[..., None], axis=-1)[..., 0]
+    return np.where(n > 0, 0.5 * (lo + hi), 0.0)
