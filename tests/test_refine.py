@@ -1,5 +1,5 @@
-"""Caliper angle refinement (daemon/detect/refine.py) on drawn pens: it snaps to the long edges, keeps the
-network's angle where there are none, and ignores a neighbour lying across the pen."""
+"""Caliper angle refinement (daemon/detect/refine.py) on drawn pens: it snaps to the long edges from up to 15° off,
+keeps the network's angle where there are none, and ignores a neighbour lying across the pen."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def _angle_error(a: float, b: float) -> float:
 
 
 @pytest.mark.parametrize("true_angle", [0.0, 33.0, 90.0, 151.0])
-@pytest.mark.parametrize("guess_off", [-3.0, 4.0])
+@pytest.mark.parametrize("guess_off", [-3.0, 4.0, -13.0, 15.0])
 def test_angle_snaps_to_the_long_edges(true_angle: float, guess_off: float) -> None:
     img = np.full((300, 300, 3), 40, np.uint8)
     pen = np.array([150.0, 150.0, 76.0, 18.0, true_angle])

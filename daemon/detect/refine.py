@@ -7,9 +7,9 @@ to each edge's points robustly (Theil–Sen, then the points within a pixel of i
 part of the edge, or its own edge runs through the profile, those points fall out instead of pulling the line
 along. The box turns onto the slope the inliers of both edges share.
 
-Second validation set, mean angle error of the matched boxes: shipped model 1.57° from the network, 1.43° with
+Second validation set, mean angle error of the matched boxes: colour model 1.57° from the network, 1.43° with
 the earlier structure-tensor refinement (the mean gradient direction in the box, which a covering neighbour's
-edges pull over), 0.94° with the calipers; height-channel model 1.20° → 1.29° → 0.74°.
+edges pull over), 0.87° with the calipers; height-channel model 1.20° → 1.29° → 0.71°.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ import numpy as np
 
 SPAN = 0.48
 """The calipers cover ±this share of the box's length about its centre."""
-CALIPERS = 40
-"""Calipers per long edge (about every 2 px along a pen)."""
+CALIPERS = 30
+"""Calipers per long edge (about every 2.6 px along a pen)."""
 REACH = 0.18
 """Each profile reaches ±this share of the box's width across the box's edge line."""
-SAMPLES = 15
-"""Samples per profile (about every half pixel across a pen's edge)."""
+SAMPLES = 11
+"""Samples per profile (about every 0.7 px across a pen's edge)."""
 MIN_STEP = 16.0
 """Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch)."""
 INLIER_PX = 1.0
@@ -34,23 +34,52 @@ MIN_INLIER_SPAN = 0.3
 """An edge is used if its inliers are at least this many and cover at least this share of the box's length."""
 MAX_TURN_DEG = 10.0
 """A larger correction is the edge of something else: the network's angle stays."""
+WEAK_SUPPORT = 22
+"""Fewer edge points than this from the network's angle (of 2 × CALIPERS; a pen in the open gives about 40, a
+box more than 6° off about 15) and the calipers also start from ``OTHER_STARTS_DEG`` about it."""
+OTHER_STARTS_DEG = (-16.0, -8.0, 8.0, 16.0)
+SWITCH_RATIO, SWITCH_MARGIN = 1.5, 10
+"""Another start wins if it finds at least this many times, and this many more, edge points."""
 
 _PAIRS = np.triu_indices(CALIPERS, 1)
 
 
 def refine_angles(roi: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Copy of ``boxes`` (N, 5, ROI px) with each angle turned onto its long edges where both or one are clear."""
+    """Copy of ``boxes`` (N, 5, ROI px) with each angle turned onto its long edges where both or one are clear.
+
+    The calipers see an edge only within ±5° of where they start. They start from the network's angle; where
+    they find few edge points there (a box turned 20° off a pen lies across its edges), also from
+    ``OTHER_STARTS_DEG`` about it, and a start that finds clearly more of the edges wins.
+    """
     out = np.array(boxes, dtype=np.float64).reshape(-1, 5)
     if not len(out):
         return out
     gray = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY) if roi.ndim == 3 else roi
-    s, t, found = edge_points(gray.astype(np.float32), out)
-    slope, usable = common_slope(s, t, found, out[:, 2])
-    turn = np.degrees(np.arctan(slope))
-    ok = usable & (np.abs(turn) <= MAX_TURN_DEG)
-    # an edge line t = c + slope·s runs along u + slope·v: the box turns by −atan(slope) (angles CCW, y down)
-    out[ok, 4] = (out[ok, 4] - turn[ok]) % 180.0
+    gray = gray.astype(np.float32)
+    angle, support = _caliper_angles(gray, out)
+    weak = np.flatnonzero(support < WEAK_SUPPORT)
+    if len(weak):
+        tried = np.repeat(out[None, weak], len(OTHER_STARTS_DEG), axis=0)  # (S, W, 5)
+        tried[..., 4] += np.asarray(OTHER_STARTS_DEG)[:, None]
+        other, other_support = (a.reshape(tried.shape[:2]) for a in _caliper_angles(gray, tried.reshape(-1, 5)))
+        best = np.argmax(other_support, axis=0)
+        cols = np.arange(len(weak))
+        won = other_support[best, cols] >= np.maximum(SWITCH_RATIO * support[weak], support[weak] + SWITCH_MARGIN)
+        angle[weak[won]] = other[best, cols][won]
+        support[weak[won]] = other_support[best, cols][won]
+    ok = support > 0
+    out[ok, 4] = angle[ok]
     return out
+
+
+def _caliper_angles(gray: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each box's angle turned onto its edges from where it starts, and the number of edge points behind it
+    (0: no edge found, or a turn larger than ``MAX_TURN_DEG``)."""
+    s, t, found = edge_points(gray, boxes)
+    slope, support = common_slope(s, t, found, boxes[:, 2])
+    turn = np.degrees(np.arctan(slope))
+    # an edge line t = c + slope·s runs along u + slope·v: the box turns by −atan(slope) (angles CCW, y down)
+    return (boxes[:, 4] - turn) % 180.0, np.where(np.abs(turn) <= MAX_TURN_DEG, support, 0)
 
 
 def edge_points(gray: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -91,7 +120,8 @@ def edge_points(gray: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.nda
 def common_slope(s: np.ndarray, t: np.ndarray, found: np.ndarray, length: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """The slope dt/ds the two edges' inliers share (least squares about each edge's own mean), per box, and
-    whether any edge qualified (enough inliers over enough of the length)."""
+    its support: the number of inlier points on the edges that qualified (enough inliers over enough of the
+    length; 0: no slope)."""
     n = len(s)
     ss = np.broadcast_to(s[:, None, :], t.shape)
     i, k = _PAIRS
@@ -109,7 +139,7 @@ def common_slope(s: np.ndarray, t: np.ndarray, found: np.ndarray, length: np.nda
     dt = np.where(w, t - (np.where(w, t, 0.0).sum(axis=2) / count)[..., None], 0.0)
     num, den = (ds * dt).sum(axis=(1, 2)), (ds * ds).sum(axis=(1, 2))
     usable = edge_ok.any(axis=1) & (den > 0)
-    return np.divide(num, den, out=np.zeros(n), where=usable), usable
+    return np.divide(num, den, out=np.zeros(n), where=usable), np.where(usable, np.count_nonzero(w, axis=(1, 2)), 0)
 
 
 def _median_where(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
