@@ -25,8 +25,9 @@ REACH = 0.18
 """Each profile reaches ±this share of the box's width across the box's edge line."""
 SAMPLES = 11
 """Samples per profile (about every 0.7 px across a pen's edge)."""
-MIN_STEP = 16.0
-"""Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch)."""
+MIN_STEP = 12.0
+"""Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch). The real D455 frame's edges are
+softer than generated ones: at 16 one of its pens found too few edge points to be refined at all."""
 INLIER_PX = 1.0
 """Edge points within this of an edge's robust line are its inliers."""
 MIN_INLIERS = 6
