@@ -35,6 +35,10 @@ END_LENGTH_TOLERANCE_MM = 12.0
 found was the edge of something else)."""
 MIN_END_SAMPLES = 3
 """Depth samples needed on each side of an end's split."""
+END_GAP_MM = 1.0
+"""A part ends at most this far past its last depth sample (about half the samples' spacing): a wider stretch
+without depth there is the stereo camera's shadow past the end, not the part (second validation set: position
+2.56 → 2.32 mm; the middle of the gap, before: 0.5 → 2.33, 2 → 2.36, no gap at all 2.36)."""
 COVER_CHECK_MM = 8.0
 """An end is covered when samples higher than the part lie beyond this far inside it."""
 
@@ -169,7 +173,8 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     ``s_mm`` with heights ``dh_mm`` relative to the part's fitted top; None if the end is not seen.
 
     Samples within half a thickness of the top are on the part, those lower are past its end. The end is the
-    split that leaves the most samples on the right side of it (at least 85 %, at least three on each side). An
+    split that leaves the most samples on the right side of it (at least 85 %, at least three on each side),
+    halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part. An
     end covered by a higher object (samples above the top) is not seen. The split is met in board millimetres,
     so a part's end face, seen obliquely, lies at the end and not beyond it.
     """
@@ -191,7 +196,7 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     k = j + 1
     if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
         return None
-    return float(0.5 * (s[k - 1] + s[k]))
+    return float(min(0.5 * (s[k - 1] + s[k]), s[k - 1] + END_GAP_MM))
 
 
 def centre_from_ends(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, length_mm: float) -> float | None:

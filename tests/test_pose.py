@@ -12,6 +12,7 @@ from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
 from daemon.pose import (
     camera_height_mm,
     centre_from_ends,
+    find_end,
     fit_height_along_axis,
     metric_pose,
     metric_poses,
@@ -136,6 +137,18 @@ def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
     assert centre_from_ends(s, dh, 15.0, 140.0) == pytest.approx(4.0, abs=0.5)
     s, dh = _profile((-63.0, 71.0), (-15.0, -10.0))  # one end over a lower pen
     assert centre_from_ends(s, dh, 15.0, 134.0) == pytest.approx(4.0, abs=0.5)
+
+
+def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> None:
+    """No depth from 60 to 68 mm past the part's last sample (the camera's shadow): the end is within a
+    millimetre of that sample, not halfway across the gap; without the gap the end is halfway between samples."""
+    s = np.r_[np.arange(40.0, 60.1, 1.5), np.arange(68.0, 80.0, 1.5)]
+    dh = np.where(s < 64.0, 0.0, -15.0)
+    end = find_end(s, dh, 15.0, 62.0)
+    assert end is not None and 59.5 < end <= 59.5 + 1.0
+    s = np.arange(40.0, 80.0, 1.5)
+    dh = np.where(s < 64.0, 0.0, -15.0)
+    assert find_end(s, dh, 15.0, 62.0) == pytest.approx(0.5 * (s[s < 64].max() + s[s >= 64].min()))
 
 
 @pytest.mark.parametrize(("ends", "beyond", "length", "why"), [
