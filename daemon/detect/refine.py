@@ -9,7 +9,7 @@ along. The box turns onto the slope the inliers of both edges share.
 
 Second validation set, mean angle error of the matched boxes: colour model 1.57° from the network, 1.43° with
 the earlier structure-tensor refinement (the mean gradient direction in the box, which a covering neighbour's
-edges pull over), 0.87° with the calipers; height-channel model 1.20° → 1.29° → 0.71°.
+edges pull over), 0.90° with the calipers; height-channel model 1.20° → 1.29° → 0.71°.
 """
 
 from __future__ import annotations
