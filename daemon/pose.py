@@ -138,7 +138,8 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
         for m in np.flatnonzero(meets):
             covered[m, at] = quad_mask(quads[m], ibox)[iy, ix]
     valid = values > 0
-    px = np.column_stack([xs[valid] + x0, ys[valid] + y0]).astype(np.float64)
+    px = np.empty((np.count_nonzero(valid), 2))
+    px[:, 0], px[:, 1] = xs[valid] + x0, ys[valid] + y0
     return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
 
 
@@ -159,13 +160,14 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     mad = median(np.abs(h_mm - med))
     keep = np.abs(h_mm - med) <= max(3.0, 3.0 * 1.4826 * mad)
     s, h = s_mm[keep], h_mm[keep]
-    if len(s) < MIN_DEPTH_PIXELS or np.ptp(s) < 15.0:
+    if len(s) < MIN_DEPTH_PIXELS or s.max() - s.min() < 15.0:  # np.ptp costs several times more
         return median(h), 0.0
-    ds = s - s.mean()
-    slope = float(ds @ (h - h.mean()) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
+    s_mean, h_mean = s.mean(), h.mean()
+    ds = s - s_mean
+    slope = float(ds @ (h - h_mean) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
     if abs(slope) > MAX_SLOPE:
         return median(h), 0.0
-    return float(h.mean() - slope * s.mean()), slope
+    return float(h_mean - slope * s_mean), slope
 
 
 def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> float | None:
@@ -301,7 +303,7 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
         offset = centre_from_ends(s - s0, heights - (h + slope * s), part_thickness_mm,
                                   float(np.linalg.norm((ends[1] - ends[0])[:2])))
         if offset is not None:
-            middle = middle + offset * np.append(axis, 0.0)
+            middle = middle + offset * np.array([axis[0], axis[1], 0.0])
             h += slope * offset
     if slope:  # a tilted part: each end's ray met at that end's own height, or the yaw takes the parallax
         along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])

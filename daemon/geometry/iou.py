@@ -18,6 +18,7 @@ written with its sides swapped and its angle turned by 90° is the same polygon 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import cv2
@@ -109,11 +110,12 @@ def _few_intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ~2 µs per pair. It works in float32, so each pair is clipped relative to b's centre (~1e-3 px² of rounding
     for 100 px boxes, an IoU error ~1e-6): only for decisions against a threshold, never for reported IoUs.
     """
-    rel = a.copy()
-    rel[:, :2] -= b[:, :2]
-    ca = rbox_to_corners(rel).astype(np.float32)
-    cb = rbox_to_corners(np.column_stack([np.zeros((len(b), 2)), b[:, 2:]])).astype(np.float32)
-    return np.array([cv2.intersectConvexConvex(p, q)[0] for p, q in zip(ca, cb, strict=True)], dtype=np.float64)
+    both = np.concatenate([a, b])  # one corner computation for both: a relative to b's centre, b at the origin
+    both[:len(a), :2] -= b[:, :2]
+    both[len(a):, :2] = 0.0
+    corners = rbox_to_corners(both).astype(np.float32)
+    return np.array([cv2.intersectConvexConvex(p, q)[0] for p, q in zip(corners[:len(a)], corners[len(a):],
+                                                                        strict=True)], dtype=np.float64)
 
 
 def _intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -171,7 +173,7 @@ def _cos_delta(angle_a: np.ndarray, angle_b: np.ndarray) -> np.ndarray:
 
 def _interval_overlap(distance: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Overlap length of two intervals of lengths ``a`` and ``b`` whose centres are ``distance`` apart."""
-    return np.clip(np.minimum((a + b) / 2.0 - distance, np.minimum(a, b)), 0.0, None)
+    return np.maximum(np.minimum((a + b) / 2.0 - distance, np.minimum(a, b)), 0.0)  # np.clip costs 3× more
 
 
 def _turned_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -207,7 +209,8 @@ def _turn_loss_bound(length: np.ndarray, width: np.ndarray, delta: np.ndarray) -
     def beyond_edge(half_height: np.ndarray, half_span: np.ndarray) -> np.ndarray:
         # ∫ over x in [−half_span, half_span] of max(0, α − t·x), α = half_height·(1 − 1/cos δ) ≤ 0
         alpha = half_height * (1.0 - 1.0 / c)
-        x_end = np.clip(np.divide(alpha, t, out=np.full_like(alpha, -np.inf), where=t > 0), -half_span, half_span)
+        x_end = np.minimum(np.maximum(np.divide(alpha, t, out=np.full_like(alpha, -np.inf), where=t > 0), -half_span),
+                           half_span)
         return alpha * (x_end + half_span) - 0.5 * t * (x_end ** 2 - half_span ** 2)
 
     bound = 2.0 * beyond_edge(0.5 * width, 0.5 * length) + 2.0 * beyond_edge(0.5 * length, 0.5 * width)
@@ -239,13 +242,13 @@ def iou_exceeds_each(a: np.ndarray, b: np.ndarray, thresholds: Sequence[float],
     turned, cap = _turned_intersection(a, b), np.minimum(area_a, area_b)
     # crossing boxes meet inside the parallelogram where their long strips cross: w_a·w_b / sin δ
     crossing = np.divide(a[:, 3] * b[:, 3], np.sin(delta), out=np.full_like(delta, np.inf), where=delta > 1e-6)
-    low = _iou(np.clip(turned - slack, 0.0, cap), area_a, area_b)
-    high = _iou(np.clip(np.minimum(turned + slack, crossing * (1 + 1e-9)), 0.0, cap), area_a, area_b)
+    low = _iou(np.minimum(np.maximum(turned - slack, 0.0), cap), area_a, area_b)
+    high = _iou(np.minimum(np.maximum(np.minimum(turned + slack, crossing * (1 + 1e-9)), 0.0), cap), area_a, area_b)
     out = [low > t for t in thresholds]
     wanted = wanted or [None] * len(thresholds)
     open_ = [(high > t) & ~sure & (True if w is None else w) for t, sure, w in zip(thresholds, out, wanted,
                                                                                    strict=True)]
-    undecided = np.flatnonzero(np.any(open_, axis=0))
+    undecided = np.flatnonzero(functools.reduce(np.logical_or, open_))
     if len(undecided):
         ua, ub = a[undecided], b[undecided]
         inter = _few_intersection_areas(ua, ub) if len(undecided) <= _FEW_PAIRS else _intersection_areas(ua, ub)

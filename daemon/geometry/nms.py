@@ -65,7 +65,7 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
     b, cls = b[order], cls[order]
     alive = np.ones(len(b), dtype=bool)
     voting = vote_iou is not None
-    everyone = np.arange(len(b))
+    later = np.arange(len(b))
     kept: list[int] = []
     members: list[np.ndarray] = []
     for i in range(len(b)):
@@ -75,12 +75,15 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
             continue
         kept.append(i)
         # the survivors it may suppress; when voting, every other candidate of its class may vote
-        others = np.delete(everyone, i) if voting else i + 1 + np.flatnonzero(alive[i + 1:])
-        near = others[(cls[others] == cls[i]) & may_overlap(b[i], b[others])]
+        close = (cls == cls[i]) & may_overlap(b[i], b)
+        close[i] = False
+        if not voting:
+            close &= alive & (later > i)
+        near = np.flatnonzero(close)
         survivor = (near > i) & alive[near]
         above = iou_exceeds_each(np.broadcast_to(b[i], (len(near), 5)), b[near], thresholds,
                                  [survivor, None] if voting else None)
         alive[near[above[0] & survivor]] = False
         if voting:
-            members.append(order[np.r_[i, near[above[1]]]])
+            members.append(order[np.concatenate(([i], near[above[1]]))])
     return order[np.asarray(kept, dtype=np.int64)].astype(np.int64), members
