@@ -162,7 +162,7 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     s, h = s_mm[keep], h_mm[keep]
     if len(s) < MIN_DEPTH_PIXELS or s.max() - s.min() < 15.0:  # np.ptp costs several times more
         return median(h), 0.0
-    s_mean, h_mean = s.mean(), h.mean()
+    s_mean, h_mean = s.sum() / len(s), h.sum() / len(h)  # np.mean's wrapper costs more than the sum
     ds = s - s_mean
     slope = float(ds @ (h - h_mean) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
     if abs(slope) > MAX_SLOPE:
