@@ -65,7 +65,7 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
     b, cls = b[order], cls[order]
     alive = np.ones(len(b), dtype=bool)
     voting = vote_iou is not None
-    later = np.arange(len(b))
+    index = np.arange(len(b))
     kept: list[int] = []
     members: list[np.ndarray] = []
     for i in range(len(b)):
@@ -78,7 +78,7 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
         close = (cls == cls[i]) & may_overlap(b[i], b)
         close[i] = False
         if not voting:
-            close &= alive & (later > i)
+            close &= alive & (index > i)
         near = np.flatnonzero(close)
         survivor = (near > i) & alive[near]
         above = iou_exceeds_each(np.broadcast_to(b[i], (len(near), 5)), b[near], thresholds,

@@ -1,6 +1,6 @@
 """Pixels of convex image quadrilaterals with sub-pixel corners: the image window a quad covers, drawing it into
-a mask over that window, and the pixels a mask holds. Shared by the depth patches of the pose, the angle
-refinement and the gripper-clearance test of picking."""
+a mask over that window, and the pixels a mask holds. Shared by the depth patches of the pose and the
+gripper-clearance test of picking."""
 
 from __future__ import annotations
 
