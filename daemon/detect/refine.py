@@ -126,14 +126,12 @@ def common_slope(s: np.ndarray, t: np.ndarray, found: np.ndarray, length: np.nda
     n = len(s)
     ss = np.broadcast_to(s[:, None, :], t.shape)
     i, k = _PAIRS
-    enough = np.count_nonzero(found, axis=2) >= MIN_INLIERS
     slope0 = _median_where((t[..., k] - t[..., i]) / (ss[..., k] - ss[..., i]), found[..., i] & found[..., k])
     rest = t - slope0[..., None] * ss
     level = _median_where(rest, found)
     inlier = found & (np.abs(rest - level[..., None]) < INLIER_PX)
     covered = np.where(inlier, ss, -np.inf).max(axis=2) - np.where(inlier, ss, np.inf).min(axis=2)
-    edge_ok = enough & (np.count_nonzero(inlier, axis=2) >= MIN_INLIERS) & (covered >= MIN_INLIER_SPAN
-                                                                           * length[:, None])
+    edge_ok = (np.count_nonzero(inlier, axis=2) >= MIN_INLIERS) & (covered >= MIN_INLIER_SPAN * length[:, None])
     w = inlier & edge_ok[..., None]
     count = np.maximum(np.count_nonzero(w, axis=2), 1)
     ds = np.where(w, ss - (np.where(w, ss, 0.0).sum(axis=2) / count)[..., None], 0.0)
