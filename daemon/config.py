@@ -16,7 +16,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 from daemon.board import Board
 from daemon.picking import PickRules
-from daemon.pose import PART_THICKNESS_MM
+from daemon.pose import PART_LENGTH_MM, PART_THICKNESS_MM
 from daemon.publish.config import ModbusConfig
 
 T = TypeVar("T")
@@ -115,6 +115,9 @@ class PoseConfig:
     part_thickness_mm: float = PART_THICKNESS_MM
     """The part's own height when lying (a pen: its diameter); its detected box centre is the image of its
     middle, half this below the top."""
+    part_length_mm: float = PART_LENGTH_MM
+    """The part's length: where one end of a part lies under another, the middle is this far from the end seen
+    in the depth, half of it; 0 takes each detected box's length."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,9 @@ def load_config(path: str | Path) -> Config:
     _check_board(config.board, path)
     if config.roi.size_px < 32:
         raise ConfigError(path, "roi.size_px", f"expected an integer >= 32, got {config.roi.size_px}")
+    for key in ("part_thickness_mm", "part_length_mm"):
+        if (value := getattr(config.pose, key)) < 0:
+            raise ConfigError(path, f"pose.{key}", f"expected a number >= 0, got {value}")
     return config
 
 

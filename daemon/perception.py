@@ -23,7 +23,7 @@ from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
-from daemon.pose import PART_THICKNESS_MM, Pose, camera_height_mm, metric_poses, outlines_px, paper_pose
+from daemon.pose import PART_LENGTH_MM, PART_THICKNESS_MM, Pose, camera_height_mm, metric_poses, outlines_px, paper_pose
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
@@ -53,7 +53,7 @@ class Perception:
 
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
                  fallback_height_mm: float = 20.0, part_thickness_mm: float = PART_THICKNESS_MM,
-                 dist: np.ndarray | None = None,
+                 part_length_mm: float = PART_LENGTH_MM, dist: np.ndarray | None = None,
                  baseline: MarkerBaseline | None = None, drift_px: float = 3.0) -> None:
         self.board = board
         self.detector = detector
@@ -62,6 +62,7 @@ class Perception:
         self.pose_method = pose_method
         self.fallback_height_mm = fallback_height_mm
         self.part_thickness_mm = part_thickness_mm
+        self.part_length_mm = part_length_mm
         self.dist = dist
         self.baseline = baseline
         self.drift_px = drift_px
@@ -106,5 +107,5 @@ class Perception:
             h_c = camera_height_mm(view.pose)
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
         return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
-                            part_thickness_mm=self.part_thickness_mm,
+                            part_thickness_mm=self.part_thickness_mm, part_length_mm=self.part_length_mm,
                             occluders=det.scores > self.detector.sure_score)

@@ -41,6 +41,11 @@ without depth there is the stereo camera's shadow past the end, not the part (se
 2.56 → 2.32 mm; the middle of the gap, before: 0.5 → 2.33, 2 → 2.36, no gap at all 2.36)."""
 COVER_CHECK_MM = 8.0
 """An end is covered when samples higher than the part lie beyond this far inside it."""
+PART_LENGTH_MM = 130.0
+"""Default part length: the shipped model's pens (the generated ones are 125–135 mm long)."""
+EXTENT_TOLERANCE_MM = 5.0
+"""A part's depth reaching up to this much farther than the part is long is still its own (noise, a
+neighbour's edge); beyond it, it is something else's."""
 
 
 @dataclass(frozen=True)
@@ -170,6 +175,13 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     return float(h_mean - slope * s_mean), slope
 
 
+def end_covered(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> bool:
+    """Whether a higher object lies over the part's end near ``expected_mm`` (> 0): samples (as in
+    :func:`find_end`) more than half a thickness above its top from ``COVER_CHECK_MM`` inside that end on."""
+    over = (dh_mm > thickness_mm / 2) & (s_mm > expected_mm - COVER_CHECK_MM) & (s_mm < expected_mm + END_SEARCH_MM)
+    return np.count_nonzero(over) >= MIN_END_SAMPLES
+
+
 def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> float | None:
     """Where the part ends near ``expected_mm`` (> 0) along its axis, from depth samples at axis positions
     ``s_mm`` with heights ``dh_mm`` relative to the part's fitted top; None if the end is not seen.
@@ -177,20 +189,17 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     Samples within half a thickness of the top are on the part, those lower are past its end. The end is the
     split that leaves the most samples on the right side of it (at least 85 %, at least three on each side),
     halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part. An
-    end covered by a higher object (samples above the top) is not seen. The split is met in board millimetres,
+    end covered by a higher object (:func:`end_covered`) is not seen. The split is met in board millimetres,
     so a part's end face, seen obliquely, lies at the end and not beyond it.
     """
     half = thickness_mm / 2
     near = np.abs(s_mm - expected_mm) < END_SEARCH_MM
     s, dh = s_mm[near], dh_mm[near]
-    if len(s) < 2 * MIN_END_SAMPLES:
-        return None
-    above = dh > half
-    if np.count_nonzero(above & (s > expected_mm - COVER_CHECK_MM)) >= MIN_END_SAMPLES:
+    if len(s) < 2 * MIN_END_SAMPLES or end_covered(s, dh, thickness_mm, expected_mm):
         return None
     order = np.argsort(s)
-    s, dh, above = s[order], dh[order], above[order]
-    below = dh < -half
+    s, dh = s[order], dh[order]
+    above, below = dh > half, dh < -half
     # a split after sample j places correctly the samples on the part up to j and the lower ones after it:
     # the count of lower ones plus the running sum of +1 (on the part), −1 (lower), 0 (above)
     right = np.cumsum(1 - 2 * below - above) + np.count_nonzero(below)
@@ -201,22 +210,52 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     return float(min(0.5 * (s[k - 1] + s[k]), s[k - 1] + END_GAP_MM))
 
 
-def centre_from_ends(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, length_mm: float) -> float | None:
-    """Axis offset of the part's middle from s = 0, where both its ends show in the depth (samples as in
-    :func:`find_end`, ends expected at ±``length_mm`` / 2); None unless both are seen at about that distance.
+def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
+    """How far (≥ 0) along s > 0 the part certainly extends: its farthest sample on the part (samples as in
+    :func:`find_end`) before ``MIN_END_SAMPLES`` lower ones in a row. Stretches under higher objects or without
+    depth do not stop it: the part goes on under them."""
+    ahead = s_mm > 0
+    order = np.argsort(s_mm[ahead])
+    s, dh = s_mm[ahead][order], dh_mm[ahead][order]
+    below = (dh < -thickness_mm / 2).astype(np.int64)
+    runs = np.convolve(below, np.ones(MIN_END_SAMPLES, np.int64), "valid")  # runs[i]: lower ones from i on
+    stop = np.flatnonzero(runs == MIN_END_SAMPLES)
+    on = np.flatnonzero(np.abs(dh[:stop[0] if len(stop) else len(s)]) <= thickness_mm / 2)
+    return float(s[on[-1]]) if len(on) else 0.0
 
-    The network places a box's centre along a long part to about 1.4 px (2.6 mm); a part's ends in the depth
-    fix it to about a millimetre where they are in the open.
+
+def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_length_mm: float,
+                  part_length_mm: float = 0.0) -> float | None:
+    """Axis offset of the part's middle from s = 0 (the box's middle) from the depth samples along it (as in
+    :func:`find_end`), or None to keep the box's middle.
+
+    - Both ends seen, about the box's length apart: halfway between them. The network places a box's centre
+      along a long part to about 1.4 px (2.6 mm); its ends in the depth fix it to about a millimetre.
+    - One end seen, the other under a higher object: half the part's length from the end seen. The network only
+      guesses where a hidden end is (boxes 10–20 px off along such pens).
+    - No end seen: the box's middle, moved just enough that the part, ``part_length_mm`` long, still covers all
+      of its own depth on both sides (:func:`reach`), unless that depth reaches farther than the part is long.
+
+    ``part_length_mm`` 0 takes the box's length. An end seen with the other one unclear leaves the box's middle:
+    real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels.
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
-    ends = np.abs(np.abs(s_mm) - length_mm / 2) < END_SEARCH_MM  # only the samples near either end matter
+    length = part_length_mm or box_length_mm
+    ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # only the samples near either end matter
     s, dh = s_mm[ends], dh_mm[ends]
-    plus = find_end(s, dh, thickness_mm, length_mm / 2)
-    minus = None if plus is None else find_end(-s, dh, thickness_mm, length_mm / 2)
-    if minus is None or abs(plus + minus - length_mm) > END_LENGTH_TOLERANCE_MM:
+    plus = find_end(s, dh, thickness_mm, box_length_mm / 2)
+    minus = find_end(-s, dh, thickness_mm, box_length_mm / 2)
+    if plus is not None and minus is not None:
+        return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
+    if plus is not None:
+        return plus - length / 2 if end_covered(-s, dh, thickness_mm, box_length_mm / 2) else None
+    if minus is not None:
+        return length / 2 - minus if end_covered(s, dh, thickness_mm, box_length_mm / 2) else None
+    lowest, highest = reach(s_mm, dh_mm, thickness_mm) - length / 2, length / 2 - reach(-s_mm, dh_mm, thickness_mm)
+    if lowest > highest + EXTENT_TOLERANCE_MM:
         return None
-    return 0.5 * (plus - minus)
+    return 0.5 * (lowest + highest) if lowest > highest else min(max(0.0, lowest), highest)
 
 
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -256,12 +295,14 @@ def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardP
 
 def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose,
                 *, exclude_px: Sequence[np.ndarray] = (), fallback_height_mm: float, part_thickness_mm: float = 0.0,
-                min_valid_share: float = 0.2) -> Pose:
+                part_length_mm: float = 0.0, min_valid_share: float = 0.2) -> Pose:
     """Pose from robust depth + back-projection; falls back to a known top height when depth is missing.
 
     ``exclude_px`` are image quads (:func:`outlines_px`) of objects lying on this one: their pixels are kept
     out of its depth. The box centre is the image of the part's middle, ``part_thickness_mm / 2`` below its
     top, so its ray is met at that height: a part seen obliquely gets no parallax error from its own thickness.
+    ``part_length_mm`` (0: the box's) places the middle from one end where the other is hidden
+    (:func:`middle_offset`).
     """
     rbox = np.asarray(rbox, dtype=np.float64)
     K_inv = np.linalg.inv(K)
@@ -270,15 +311,15 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
     return _pose_from_depth(rbox, H_inv, K_inv, pose, strip, keep, share,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
-                            min_valid_share=min_valid_share)
+                            part_length_mm=part_length_mm, min_valid_share=min_valid_share)
 
 
 def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, strip: np.ndarray,
                      keep: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
-                     min_valid_share: float = 0.2) -> Pose:
+                     part_length_mm: float, min_valid_share: float = 0.2) -> Pose:
     """``metric_pose`` from the depth of the object's axis strip (:func:`_patches`), back-projected into the
     board frame (N, 3), of which ``keep`` measures the object: the box's rays met at the part's height, its
-    middle moved along the axis to halfway between the part's ends where the depth shows both."""
+    middle moved along the axis to where the part's ends in the depth put it (:func:`middle_offset`)."""
     # the centre and two points on the long axis (for its direction), as rays in the board frame
     a = np.deg2rad(rbox[4])
     half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
@@ -300,8 +341,8 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
     ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
     if not low:
         s0 = float((middle[:2] - guess[:2]) @ axis)  # s is measured from guess
-        offset = centre_from_ends(s - s0, heights - (h + slope * s), part_thickness_mm,
-                                  float(np.linalg.norm((ends[1] - ends[0])[:2])))
+        offset = middle_offset(s - s0, heights - (h + slope * s), part_thickness_mm,
+                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm)
         if offset is not None:
             middle = middle + offset * np.array([axis[0], axis[1], 0.0])
             h += slope * offset
@@ -313,8 +354,8 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
-                 fallback_height_mm: float, part_thickness_mm: float, occluders: np.ndarray | None = None
-                 ) -> list[Pose]:
+                 fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float = 0.0,
+                 occluders: np.ndarray | None = None) -> list[Pose]:
     """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
 
     Where two boxes overlap, the depth belongs to the upper object. Which one that is follows from each box's
@@ -340,7 +381,8 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
         poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts, keep, share,
-                                      fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm))
+                                      fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
+                                      part_length_mm=part_length_mm))
     return poses
 
 

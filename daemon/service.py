@@ -131,7 +131,8 @@ class Service:
         baseline = self.calibration.baseline if self.calibration else None
         return Perception(self.config.board, self.detector, pose_method=self.config.pose.method,
                           fallback_height_mm=self.config.pose.part_top_height_mm,
-                          part_thickness_mm=self.config.pose.part_thickness_mm, baseline=baseline,
+                          part_thickness_mm=self.config.pose.part_thickness_mm,
+                          part_length_mm=self.config.pose.part_length_mm, baseline=baseline,
                           drift_px=self.config.calibration.drift_px)
 
     def _robot_transform(self) -> RobotTransform | None:

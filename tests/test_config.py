@@ -236,6 +236,7 @@ def test_missing_marker_ids(tmp_path: Path) -> None:
     ("[board]\nmarker_size_mm = 0\n", "board.marker_size_mm", "positive"),
     ("[board]\nmarker_size_mm = -48\n", "board.marker_size_mm", "positive"),
     ("[roi]\nsize_px = 16\n", "roi.size_px", "expected an integer >= 32, got 16"),
+    ("[pose]\npart_length_mm = -130\n", "pose.part_length_mm", "expected a number >= 0, got -130"),
 ])
 def test_out_of_range(tmp_path: Path, text: str, key: str, expected: str) -> None:
     path, e = config_error(tmp_path, text)

@@ -11,11 +11,11 @@ import pytest
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
 from daemon.pose import (
     camera_height_mm,
-    centre_from_ends,
     find_end,
     fit_height_along_axis,
     metric_pose,
     metric_poses,
+    middle_offset,
     outlines_px,
     paper_pose,
 )
@@ -122,21 +122,43 @@ def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:
     assert fit_height_along_axis(s, h)[0] == pytest.approx(30.0, abs=1.0)
 
 
-def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Depth samples along an axis: heights 0 (± noise) on a part between ``ends``, ``beyond`` past each end."""
+def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int = 0,
+             over: tuple[tuple[float, float], ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Depth samples along an axis: heights 0 (± noise) on a part between ``ends``, ``beyond`` past each end,
+    20 mm higher where a part lies ``over`` it (intervals)."""
     rng = np.random.default_rng(seed)
     s = rng.uniform(-100.0, 100.0, 1500)
     dh = rng.normal(0.0, 1.0, len(s))
     dh[s < ends[0]] += beyond[0]
     dh[s > ends[1]] += beyond[1]
+    for lo, hi in over:
+        dh[(s > lo) & (s < hi)] = 20.0 + rng.normal(0.0, 1.0, np.count_nonzero((s > lo) & (s < hi)))
     return s, dh
 
 
 def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
     s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))  # lying on the table: 15 mm steps at both ends
-    assert centre_from_ends(s, dh, 15.0, 140.0) == pytest.approx(4.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 140.0) == pytest.approx(4.0, abs=0.5)
     s, dh = _profile((-63.0, 71.0), (-15.0, -10.0))  # one end over a lower pen
-    assert centre_from_ends(s, dh, 15.0, 134.0) == pytest.approx(4.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 134.0, 130.0) == pytest.approx(4.0, abs=0.5)
+
+
+def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() -> None:
+    """A 130 mm part from −55 to 75 mm, a higher one over it from 45 mm on; the box (124 mm, as a network guesses
+    a hidden end) sits at 0. The middle is 65 mm from the end seen, or half the box's length without a part
+    length."""
+    s, dh = _profile((-55.0, 75.0), (-15.0, -15.0), over=((45.0, 100.0),))
+    assert middle_offset(s, dh, 15.0, 124.0, 130.0) == pytest.approx(10.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 124.0) == pytest.approx(7.0, abs=0.5)
+
+
+def test_a_part_hidden_at_both_ends_covers_all_of_its_own_depth() -> None:
+    """Seen only from −35 to 75 mm, a 130 mm part cannot have its middle at the box's 0: it must lie within
+    65 mm of both, so it moves to 10 mm (its true middle, 20 mm, cannot be told); a box whose middle fits the
+    depth stays."""
+    s, dh = _profile((-45.0, 85.0), (-15.0, -15.0), over=((-100.0, -35.0), (75.0, 100.0)))
+    assert middle_offset(s, dh, 15.0, 130.0, 130.0) == pytest.approx(10.0, abs=0.5)
+    assert middle_offset(s - 15.0, dh, 15.0, 130.0, 130.0) == 0.0
 
 
 def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> None:
@@ -152,22 +174,23 @@ def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> No
 
 
 @pytest.mark.parametrize(("ends", "beyond", "length", "why"), [
-    ((-63.0, 71.0), (-15.0, 20.0), 134.0, "one end under a higher part"),
     ((-63.0, 71.0), (-15.0, 0.0), 134.0, "one end against a part of the same height"),
+    ((-63.0, 71.0), (0.0, 0.0), 134.0, "the depth runs on at the part's height past both ends"),
     ((-45.0, 45.0), (-15.0, -15.0), 134.0, "ends much nearer than the box is long"),
     ((-63.0, 71.0), (-15.0, -15.0), 0.0, "no thickness known"),
     ((-63.0, 71.0), (-15.0, -15.0), 400.0, "no samples where the ends should be"),
 ])
-def test_no_middle_from_ends_unless_both_are_seen_where_expected(ends: tuple[float, float],
-                                                                 beyond: tuple[float, float], length: float,
-                                                                 why: str) -> None:
+def test_the_box_middle_stays_where_the_depth_cannot_place_the_part(ends: tuple[float, float],
+                                                                     beyond: tuple[float, float], length: float,
+                                                                     why: str) -> None:
     s, dh = _profile(ends, beyond)
-    assert centre_from_ends(s, dh, 0.0 if why == "no thickness known" else 15.0, length) is None, why
+    offset = middle_offset(s, dh, 0.0 if why == "no thickness known" else 15.0, length)
+    assert offset is None or offset == 0.0, why
 
 
 def test_a_box_off_along_the_part_is_moved_to_the_part_ends_seen_in_depth() -> None:
-    """A pen of 20 mm at the board centre; the box is 3 px (5.5 mm) off along it. The depth puts it back, unless
-    a higher part covers one end."""
+    """A pen of 20 mm at the board centre; the box is 3 px (5.5 mm) off along it. The depth puts it back, from both
+    ends, or from one end and the part's length where a higher part covers the other."""
     pose = _straight_down()
     H_inv = np.linalg.inv(_roi_homography(pose))
     pen = np.array([150.0, 150.0, 70.0, 18.0, 0.0])
@@ -183,8 +206,9 @@ def test_a_box_off_along_the_part_is_moved_to_the_part_ends_seen_in_depth() -> N
     cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, np.array([[185.0, 150.0, 40.0, 40.0, 0.0]]))[0]
                                      ).astype(np.int32), 2)
     covered[mask == 2] = pose.t[2] - 40.0
-    p = metric_pose(box, H_inv, covered, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0)
-    assert p.position_mm[0] == pytest.approx(275.0 + 3 * 550 / 300, abs=0.6)  # the box's own centre
+    p = metric_pose(box, H_inv, covered, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0,
+                    part_length_mm=70 * 780 / 800 * 550 / 300)  # its top: 70 px seen from 780 mm
+    assert p.position_mm == pytest.approx((275.0, 275.0, 20.0), abs=0.6)
 
 
 @pytest.fixture(scope="module")
