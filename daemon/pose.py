@@ -43,6 +43,10 @@ COVER_CHECK_MM = 8.0
 """An end is covered when samples higher than the part lie beyond this far inside it."""
 PART_LENGTH_MM = 130.0
 """Default part length: the shipped model's pens (the generated ones are 125–135 mm long)."""
+MAX_LOWER_SHARE, FIT_MARGIN_MM = 0.05, 3.0
+"""A middle placed from one end or from the part's extent is kept only if at most this share of the depth
+samples over the part placed there (``FIT_MARGIN_MM`` in from its ends) lies lower than it: otherwise the top
+the pose fitted is that of a part lying across it (second validation set: 1.92 → 1.85 mm)."""
 EXTENT_TOLERANCE_MM = 5.0
 """A part's depth reaching up to this much farther than the part is long is still its own (noise, a
 neighbour's edge); beyond it, it is something else's."""
@@ -237,7 +241,8 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
       of its own depth on both sides (:func:`reach`), unless that depth reaches farther than the part is long.
 
     ``part_length_mm`` 0 takes the box's length. An end seen with the other one unclear leaves the box's middle:
-    real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels.
+    real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels. So
+    does a middle from one end or the extent that would put the part over lower depth (``MAX_LOWER_SHARE``).
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
@@ -249,13 +254,20 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     if plus is not None and minus is not None:
         return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
     if plus is not None:
-        return plus - length / 2 if end_covered(-s, dh, thickness_mm, box_length_mm / 2) else None
-    if minus is not None:
-        return length / 2 - minus if end_covered(s, dh, thickness_mm, box_length_mm / 2) else None
-    lowest, highest = reach(s_mm, dh_mm, thickness_mm) - length / 2, length / 2 - reach(-s_mm, dh_mm, thickness_mm)
-    if lowest > highest + EXTENT_TOLERANCE_MM:
+        offset = plus - length / 2 if end_covered(-s, dh, thickness_mm, box_length_mm / 2) else None
+    elif minus is not None:
+        offset = length / 2 - minus if end_covered(s, dh, thickness_mm, box_length_mm / 2) else None
+    else:
+        lowest = reach(s_mm, dh_mm, thickness_mm) - length / 2
+        highest = length / 2 - reach(-s_mm, dh_mm, thickness_mm)
+        if lowest > highest + EXTENT_TOLERANCE_MM:
+            return None
+        offset = 0.5 * (lowest + highest) if lowest > highest else min(max(0.0, lowest), highest)
+    if offset is None:
         return None
-    return 0.5 * (lowest + highest) if lowest > highest else min(max(0.0, lowest), highest)
+    between = np.abs(s_mm - offset) < length / 2 - FIT_MARGIN_MM
+    lower = np.count_nonzero(dh_mm[between] < -thickness_mm / 2)
+    return offset if lower <= MAX_LOWER_SHARE * np.count_nonzero(between) else None
 
 
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

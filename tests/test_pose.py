@@ -150,6 +150,9 @@ def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() 
     s, dh = _profile((-55.0, 75.0), (-15.0, -15.0), over=((45.0, 100.0),))
     assert middle_offset(s, dh, 15.0, 124.0, 130.0) == pytest.approx(10.0, abs=0.5)
     assert middle_offset(s, dh, 15.0, 124.0) == pytest.approx(7.0, abs=0.5)
+    gap = (s > -10.0) & (s < 10.0)
+    dh[gap] -= 15.0  # lower depth inside: the "top" was another part's, lying across this one
+    assert middle_offset(s, dh, 15.0, 124.0, 130.0) is None
 
 
 def test_a_part_hidden_at_both_ends_covers_all_of_its_own_depth() -> None:
