@@ -23,6 +23,14 @@ INNER_LENGTH = 0.8
 MIN_DEPTH_PIXELS = 12
 MAX_SLOPE = float(np.tan(np.deg2rad(35.0)))
 """A fitted tilt steeper than this is a fit across two parts, not one part: the median is used instead."""
+LINE_BINS, LINE_BAND_MM = 5, 3.0
+"""The height fit's stretches along the axis and its inlier band (:func:`fit_height_along_axis`; second
+validation set: height error 0.75 → 0.60 mm, position 1.85 → 1.74 mm; 6 or 8 stretches no better)."""
+LINE_CLEAN_SHARE = 0.9
+"""A first line with this share of the samples within the band is kept as it is (most parts: cheap)."""
+LINE_SCORED_SAMPLES = 128
+"""About how many samples count each candidate line's inliers."""
+_BIN_PAIRS = np.triu_indices(LINE_BINS, 1)
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
 STRIP_LENGTH, STRIP_WIDTH = 1.2, 0.5
@@ -162,21 +170,57 @@ def median(values: np.ndarray) -> float:
     return float(0.5 * (part[half - 1] + part[half]))
 
 
-def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, float]:
-    """Height at s = 0 and slope of a robust straight-line fit h(s) along the object's axis (tilted parts, one
-    end hidden); slope 0 where no line can be trusted (few pixels, a short span, or steeper than 35°)."""
-    med = median(h_mm)
-    mad = median(np.abs(h_mm - med))
-    keep = np.abs(h_mm - med) <= max(3.0, 3.0 * 1.4826 * mad)
-    s, h = s_mm[keep], h_mm[keep]
+def _least_squares(s: np.ndarray, h: np.ndarray) -> tuple[float, float] | None:
+    """Height at s = 0 and slope of the least-squares line h(s); None from few samples, a short span or a slope
+    steeper than ``MAX_SLOPE`` (a fit across two parts)."""
     if len(s) < MIN_DEPTH_PIXELS or s.max() - s.min() < 15.0:  # np.ptp costs several times more
-        return median(h), 0.0
+        return None
     s_mean, h_mean = s.sum() / len(s), h.sum() / len(h)  # np.mean's wrapper costs more than the sum
     ds = s - s_mean
-    slope = float(ds @ (h - h_mean) / (ds @ ds))  # least squares, closed form (polyfit costs 10× more)
-    if abs(slope) > MAX_SLOPE:
-        return median(h), 0.0
-    return float(h_mean - slope * s_mean), slope
+    slope = float(ds @ (h - h_mean) / (ds @ ds))  # closed form (polyfit costs 10× more)
+    return None if abs(slope) > MAX_SLOPE else (float(h_mean - slope * s_mean), slope)
+
+
+def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, float]:
+    """Height at s = 0 and slope of a robust straight-line fit h(s) along the object's axis (tilted parts, one
+    end hidden); slope 0 where no line can be trusted (few pixels, a short span, or steeper than 35°).
+
+    A part's top is one straight line along it; the other depth in its strip (a part lying across it that no
+    sure box covers, one under an end) lies off that line, wherever it is. The line through the samples within
+    a few MADs of the median height is kept if nearly all samples lie within ``LINE_BAND_MM`` of it. Otherwise
+    candidate lines join the medians of ``LINE_BINS`` stretches along the axis, pairwise, besides the flat line
+    at the median height; the one with the most samples within the band wins and is refitted to those. (The
+    first line alone was pulled by a pen across a steeply tilted one: 15 mm too high.)
+    """
+    med = median(h_mm)
+    mad = median(np.abs(h_mm - med))
+    trimmed = np.abs(h_mm - med) <= max(3.0, 3.0 * 1.4826 * mad)
+    line = _least_squares(s_mm[trimmed], h_mm[trimmed])
+    n = len(s_mm)
+    if line is None and (n < MIN_DEPTH_PIXELS or s_mm.max() - s_mm.min() < 15.0):
+        return median(h_mm[trimmed]), 0.0
+    if line is not None and np.count_nonzero(np.abs(h_mm - line[0] - line[1] * s_mm) <= LINE_BAND_MM) >= \
+            LINE_CLEAN_SHARE * n:
+        return line
+    order = np.argsort(s_mm)
+    s, h = s_mm[order], h_mm[order]
+    per_bin = n // LINE_BINS
+    middle = per_bin // 2
+    bin_s = s[middle:per_bin * LINE_BINS:per_bin]  # s is sorted: each stretch's middle sample
+    bin_h = np.partition(h[:per_bin * LINE_BINS].reshape(LINE_BINS, per_bin), middle, axis=1)[:, middle]
+    i, j = _BIN_PAIRS
+    slopes, heights = np.zeros(len(i) + 1), np.empty(len(i) + 1)
+    slopes[1:] = (bin_h[j] - bin_h[i]) / np.maximum(bin_s[j] - bin_s[i], 1e-6)
+    heights[0], heights[1:] = med, bin_h[i] - slopes[1:] * bin_s[i]
+    usable = np.abs(slopes) <= MAX_SLOPE
+    slopes, heights = slopes[usable], heights[usable]
+    step = max(1, n // LINE_SCORED_SAMPLES)  # every step-th sample scores the lines: as good, far cheaper
+    scored = np.abs(h[::step] - heights[:, None] - slopes[:, None] * s[::step]) <= LINE_BAND_MM
+    best = int(np.argmax(np.count_nonzero(scored, axis=1)))
+    on = np.abs(h - heights[best] - slopes[best] * s) <= LINE_BAND_MM
+    if not on.any():
+        return med, 0.0
+    return _least_squares(s[on], h[on]) or (median(h[on]), 0.0)
 
 
 def end_covered(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> bool:

@@ -122,6 +122,18 @@ def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:
     assert fit_height_along_axis(s, h)[0] == pytest.approx(30.0, abs=1.0)
 
 
+def test_height_fit_keeps_to_a_steep_part_under_a_flat_one_across_it() -> None:
+    """A part tilted 23° with a flatter one lying across it 20–30 mm higher over a quarter of its strip (not
+    covered by a sure box): the line follows the tilted part, not a compromise between the two."""
+    rng = np.random.default_rng(1)
+    s = rng.uniform(-55.0, 40.0, 500)
+    h = 184.0 - 0.42 * s + rng.normal(0.0, 0.8, len(s))
+    across = (s > 10.0) & (s < 36.0)
+    h[across] = 204.0 + 0.1 * s[across] + rng.normal(0.0, 0.8, np.count_nonzero(across))
+    h0, slope = fit_height_along_axis(s, h)
+    assert h0 == pytest.approx(184.0, abs=1.0) and slope == pytest.approx(-0.42, abs=0.03)
+
+
 def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int = 0,
              over: tuple[tuple[float, float], ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """Depth samples along an axis: heights 0 (± noise) on a part between ``ends``, ``beyond`` past each end,
