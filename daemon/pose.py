@@ -320,8 +320,9 @@ def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[n
     return -pose.R.T @ pose.t, dirs_cam @ pose.R
 
 
-def _on_height(origin: np.ndarray, dirs: np.ndarray, h_mm: float) -> np.ndarray:
-    """Intersections of board-frame rays with the plane at height h above the table (z = −h)."""
+def _on_height(origin: np.ndarray, dirs: np.ndarray, h_mm: float | np.ndarray) -> np.ndarray:
+    """Intersections of board-frame rays with the plane at height h above the table (z = −h; one h, or one per
+    ray)."""
     s = (-h_mm - origin[2]) / dirs[:, 2]
     return origin + dirs * s[:, None]
 
@@ -365,23 +366,32 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     patch = _patches(rbox[None], H_inv, depth_mm, [list(exclude_px)])[0]
     keep, share = patch.select(range(len(exclude_px)))
     strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
-    return _pose_from_depth(rbox, H_inv, K_inv, pose, strip, keep, share,
+    origin, rays = _axis_rays(rbox[None], H_inv, K_inv, pose)
+    return _pose_from_depth(origin, rays[0], strip, keep, share,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                             part_length_mm=part_length_mm, min_valid_share=min_valid_share)
 
 
-def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose, strip: np.ndarray,
-                     keep: np.ndarray, share: float, *, fallback_height_mm: float, part_thickness_mm: float,
-                     part_length_mm: float, min_valid_share: float = 0.2) -> Pose:
+def _axis_rays(boxes: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The camera centre and, per box, the board-frame rays (N, 3, 3) of its centre and of its long axis's two
+    ends (for the axis's direction), in one homography and one ray product for all boxes."""
+    a = np.deg2rad(boxes[:, 4])
+    half = boxes[:, 2:3] / 2 * np.stack([np.cos(a), -np.sin(a)], axis=1)
+    centres = boxes[:, :2]
+    points = np.stack([centres, centres - half, centres + half], axis=1).reshape(-1, 2)
+    origin, dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, points))
+    return origin, dirs.reshape(-1, 3, 3)
+
+
+def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, keep: np.ndarray, share: float, *,
+                     fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float,
+                     min_valid_share: float = 0.2) -> Pose:
     """``metric_pose`` from the depth of the object's axis strip (:func:`_patches`), back-projected into the
-    board frame (N, 3), of which ``keep`` measures the object: the box's rays met at the part's height, its
-    middle moved along the axis to where the part's ends in the depth put it (:func:`middle_offset`)."""
-    # the centre and two points on the long axis (for its direction), as rays in the board frame
-    a = np.deg2rad(rbox[4])
-    half = rbox[2] / 2 * np.array([np.cos(a), -np.sin(a)])
-    origin, dirs = _ray_to_board(pose, K_inv, roi_to_image(H_inv, np.stack([rbox[:2], rbox[:2] - half,
-                                                                             rbox[:2] + half])))
-    centre_dir, end_dirs = dirs[:1], dirs[1:]
+    board frame (N, 3), of which ``keep`` measures the object: the box's rays (:func:`_axis_rays`) met at the
+    part's height, its middle moved along the axis to where the part's ends in the depth put it
+    (:func:`middle_offset`)."""
+    centre_dir, end_dirs = rays[:1], rays[1:]
     low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
     slope = 0.0
     if low:
@@ -404,8 +414,7 @@ def _pose_from_depth(rbox: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pos
             h += slope * offset
     if slope:  # a tilted part: each end's ray met at that end's own height, or the yaw takes the parallax
         along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])
-        ends = np.stack([_on_height(origin, end_dirs[k:k + 1], h - part_thickness_mm / 2 + slope * along[k])[0]
-                         for k in range(2)])
+        ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2 + slope * along)
     return Pose((float(middle[0]), float(middle[1]), float(h)), _yaw_deg(ends[0], ends[1]), share, low)
 
 
@@ -427,16 +436,17 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     others = [[j for j in np.flatnonzero(cover) if j != k] for k in range(len(boxes))]
     patches = _patches(boxes, H_inv, depth_mm, [[quads[j] for j in o] for o in others])
     points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
+    origin, rays = _axis_rays(boxes, H_inv, K_inv, pose)
     rough = []
     for p, pts, o in zip(patches, points, others, strict=True):
         keep, _ = p.select(range(len(o)))
         rough.append(median(-pts[keep, 2]) if np.count_nonzero(keep) >= MIN_DEPTH_PIXELS else None)
     poses = []
-    for k, (b, p, pts) in enumerate(zip(boxes, patches, points, strict=True)):
+    for k, (p, pts) in enumerate(zip(patches, points, strict=True)):
         above = [m for m, j in enumerate(others[k]) if rough[j] is not None
                  and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(b, H_inv, K_inv, pose, pts, keep, share,
+        poses.append(_pose_from_depth(origin, rays[k], pts, keep, share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                                       part_length_mm=part_length_mm))
     return poses
