@@ -305,6 +305,13 @@ def test_report_has_exactly_the_formats_keys() -> None:
     assert pose["orientation_error_deg"]["mean"] == pytest.approx(2.0)
 
 
+def test_objects_never_found_leave_out_the_difficult_and_count_unresolved_frames() -> None:
+    """Frame 0: one object found, one difficult; frame 1 unresolved (two objects): two never found, at any
+    threshold the one true positive clears."""
+    evaluation = evaluate(pose_frames(), shapely_iou, shapely_iou)
+    assert evaluation.never_found[0.5] == 2 and evaluation.never_found[0.9] == 2
+
+
 def test_report_without_any_match_keeps_the_shape() -> None:
     report = build_report(evaluate([frame([], [], GT4)], shapely_iou, shapely_iou), model="m", pose_method="paper")
     assert same_shape(report, FORMATS_EXAMPLE)

@@ -118,6 +118,7 @@ def main(args: argparse.Namespace) -> int:
     report = build_report(evaluation, model=str(args.model), pose_method=args.pose_method if is_recording else "none")
     report["score_threshold"] = detector.score_threshold
     report["nms_iou"] = detector.nms_iou
+    report["never_found"] = {f"{t:.1f}": n for t, n in evaluation.never_found.items()}
     if timings:
         report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
     write_report(args.json, report)
@@ -129,6 +130,8 @@ def main(args: argparse.Namespace) -> int:
           f"{report['detections']} detections")
     print("AP11 " + "  ".join(f"{t}: {ap[t]:.3f}" for t in ("0.1", "0.3", "0.5", "0.7", "0.9"))
           + f"  | polygon IoU 0.5: {report['ap11_polygon_iou50']:.3f}")
+    print(f"never found at ArIoU 0.5: {evaluation.never_found[0.5]} of "
+          f"{report['objects'] - report['difficult']} objects (difficult ones aside)")
     if pose["matched"]:
         pe, oe = pose["position_error_mm"], pose["orientation_error_deg"]
         print(f"pose ({args.pose_method}, {pose['matched']} matched): position mean {pe['mean']:.2f} / max "

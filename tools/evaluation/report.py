@@ -50,6 +50,9 @@ class Evaluation:
     ap11_polygon_iou50: APResult
     pose: dict[str, Any]
     """The ``pose`` block of ``pose_errors.pose_block``."""
+    never_found: dict[float, int]
+    """Per ArIoU180 threshold, the non-difficult objects no detection matched at any score: while any is left,
+    AP11 cannot exceed 10/11 (an optional field of the report, beside the §3 keys)."""
 
 
 def _pose(frames: Sequence[EvalFrame], matches: Sequence[FrameMatch]) -> dict[str, Any]:
@@ -68,6 +71,16 @@ def _pose(frames: Sequence[EvalFrame], matches: Sequence[FrameMatch]) -> dict[st
     return pose_block(*(np.concatenate(column) for column in zip(*pairs, strict=True)))
 
 
+def never_found(frames: Sequence[EvalFrame], result: APResult) -> int:
+    """How many non-difficult ground-truth objects of ``frames`` no detection of ``result`` matched."""
+    missed = 0
+    for f, m in zip(frames, result.matches, strict=True):
+        found = np.zeros(len(f.gt_boxes), bool)
+        found[m.gt_index[m.tp]] = True
+        missed += int(np.count_nonzero(~found & ~f.gt_difficult))
+    return missed
+
+
 def evaluate(frames: Sequence[EvalFrame], ariou: OverlapFn = ariou180, iou: OverlapFn = polygon_iou) -> Evaluation:
     """AP at every ArIoU180 threshold, AP at polygon IoU 0.5 and the pose errors of a data set's frames."""
     ap11 = {t: average_precision(frames, t, ariou) for t in ARIOU_THRESHOLDS}
@@ -79,6 +92,7 @@ def evaluate(frames: Sequence[EvalFrame], ariou: OverlapFn = ariou180, iou: Over
         ap11=ap11,
         ap11_polygon_iou50=average_precision(frames, 0.5, iou),
         pose=_pose(frames, ap11[POSE_THRESHOLD].matches),
+        never_found={t: never_found(frames, r) for t, r in ap11.items()},
     )
 
 
