@@ -32,6 +32,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="train objects less visible than this as background (default 0: ignore them all)")
     parser.add_argument("--height-channel", action="store_true",
                         help="also feed the ROI's height above the board (from depth; recordings only)")
+    parser.add_argument("--quality-focal", action="store_true",
+                        help="train each positive's score towards its box's ArIoU with the truth (quality focal loss)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
 
 
@@ -50,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
                       priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
-                      height_channel=args.height_channel,
+                      height_channel=args.height_channel, quality_focal=args.quality_focal,
                       command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:
         train(cfg, resume=args.resume)
