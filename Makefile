@@ -28,7 +28,7 @@ model: $(STAMP)
 	$(BIN)/binpick synth --out $(DATA)/val_paper --frames 100 --seed 3000 --preset paper --workers 2
 	$(BIN)/binpick synth --out $(DATA)/test_paper --frames 200 --seed 7777 --preset paper --workers 2
 	$(BIN)/binpick train --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
-	    --out runs/shipped --epochs 14 --batch-size 16 --seed 1 --max-minutes 55 --height-channel
+	    --out runs/shipped --epochs 14 --batch-size 16 --seed 1 --max-minutes 55 --height-channel --quality-focal
 	$(BIN)/binpick export --checkpoint runs/shipped/last.pt --out models/binpick-pens \
 	    --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
 	$(BIN)/binpick eval --dataset $(DATA)/test_paper --model models/binpick-pens.int8.onnx \
