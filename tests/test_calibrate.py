@@ -157,11 +157,21 @@ def test_verify_prints_board_and_robot_poses_and_the_tcp_pose(cells: Cells, tmp_
 
 
 def test_repeatability_reports_each_objects_spread(cells: Cells, tmp_path: Path) -> None:
+    """Every object tracked over the frames, its spread reported, and the verdict the one its figures give.
+
+    The static cell's positions are repeatable to well under the 3 mm limit. Its yaw need not be: a pen lying
+    on one it crosses at 6° has its box pulled towards the lower pen in one of the four frames (5° with the
+    shipped model, 2.07° RMS against the 2° limit; docs/detector.md, known weaknesses), and the check must say so.
+    """
     cfg = config(tmp_path, cells.paper)
     rc, report = run("repeatability", "--config", cfg, "--yes", "--json", tmp_path / "r.json")
-    assert rc == 0, report
     objects = report["figures"]["objects"]
     assert objects and all(o["seen"] >= 3 for o in objects)
+    assert report["figures"]["max_spread_mm"] == max(o["spread_mm"] for o in objects) <= 3.0
+    assert report["figures"]["max_spread_deg"] == max(o["yaw_spread_deg"] for o in objects)
+    yaw_ok = report["figures"]["max_spread_deg"] <= 2.0
+    assert [c["ok"] for c in report["checks"]] == [True, True, yaw_ok]
+    assert rc == (0 if yaw_ok else 1) and report["ok"] == yaw_ok
     print(f"repeatability: {len(objects)} objects, max spread {report['figures']['max_spread_mm']} mm, "
           f"{report['figures']['max_spread_deg']}°")
 

@@ -40,10 +40,11 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def tiny_height(tiny: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The tiny recipe with the height channel, 2 epochs, exported fp32 + int8."""
+    """The tiny recipe with the height channel and the quality focal loss (as the shipped model), 2 epochs,
+    exported fp32 + int8."""
     root = tmp_path_factory.mktemp("height")
     cfg = TrainConfig(data=[str(tiny["data"])], out=str(root / "run"), width=8, epochs=2, batch_size=4, lr=3e-3,
-                      val_fraction=0.2, seed=1, height_channel=True)
+                      val_fraction=0.2, seed=1, height_channel=True, quality_focal=True)
     best = train(cfg)
     assert cli(["export", "--checkpoint", str(best), "--out", str(root / "models" / "tiny"), "--calib",
                 str(tiny["data"]), "--calib-images", "8"]) == 0
