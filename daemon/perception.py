@@ -1,10 +1,10 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
 markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
-→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection; each stage
-timed. With a commissioning baseline the markers are also checked for drift: moved markers, or fewer than two
-agreeing, stop the cycle before detection; hidden markers with the visible ones agreeing use the baseline's
-homography.
+→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection, and each
+box moved along its part to where the pose's depth put the part's middle; each stage timed. With a
+commissioning baseline the markers are also checked for drift: moved markers, or fewer than two agreeing, stop
+the cycle before detection; hidden markers with the visible ones agreeing use the baseline's homography.
 """
 
 from __future__ import annotations
@@ -23,7 +23,16 @@ from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
-from daemon.pose import PART_LENGTH_MM, PART_THICKNESS_MM, Pose, camera_height_mm, metric_poses, outlines_px, paper_pose
+from daemon.pose import (
+    PART_LENGTH_MM,
+    PART_THICKNESS_MM,
+    Pose,
+    camera_height_mm,
+    metric_poses,
+    middles_in_roi,
+    outlines_px,
+    paper_pose,
+)
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
@@ -95,10 +104,27 @@ class Perception:
         det = replace(det, boxes=refine_angles(roi, det.boxes))
         t4 = time.perf_counter()
         poses = self._poses(det, view, depth, K)
+        if self.pose_method == "metric":
+            det = replace(det, boxes=self._centred_on_poses(det.boxes, poses, view, K))
         t5 = time.perf_counter()
         timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2) * 1e3, decode_nms=(t4 - t3) * 1e3,
                        pose=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3)
         return PerceptionResult(view, roi, det, poses, timings, check)
+
+    def _centred_on_poses(self, boxes: np.ndarray, poses: list[Pose], view: RoiView, K: np.ndarray) -> np.ndarray:
+        """The boxes centred on their poses' middles (those measured in the depth): the ends of a part in the
+        depth place it along its axis to about a millimetre, the network's box to ~1.4 px (2.6 mm). Over a stack
+        the network's box lies between the upper part and the one under it; centred, it is the upper part's,
+        as its pose already was (second validation set: pens never matched at ArIoU 0.5 1 → 0, AP11 at 0.9
+        0.555 → 0.652)."""
+        measured = np.array([not p.low_confidence for p in poses], bool)
+        if not measured.any():
+            return boxes
+        assert view.pose is not None
+        out = boxes.copy()
+        out[measured, :2] = middles_in_roi([p for p, m in zip(poses, measured, strict=True) if m], view.H, K,
+                                           view.pose, self.part_thickness_mm)
+        return out
 
     def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:
         H_inv = np.linalg.inv(view.H)

@@ -314,6 +314,17 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     return offset if lower <= MAX_LOWER_SHARE * np.count_nonzero(between) else None
 
 
+def middles_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float
+                   ) -> np.ndarray:
+    """Where each pose's middle, ``part_thickness_mm / 2`` below its top, is seen in the ROI (N, 2 px): the
+    inverse of the box centre's ray (:func:`metric_pose`), so a box moved there lies where the depth put its part."""
+    p = np.array([q.position_mm for q in poses], dtype=np.float64).reshape(-1, 3)
+    board = np.column_stack([p[:, :2], part_thickness_mm / 2 - p[:, 2]])  # z into the table
+    image = (board @ pose.R.T + pose.t) @ K.T
+    roi = _homogeneous(image[:, :2] / image[:, 2:3]) @ H.T
+    return roi[:, :2] / roi[:, 2:3]
+
+
 def _ray_to_board(pose: BoardPose, K_inv: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera centre and ray directions (N, 3) of pixels, in the board frame (z into the table)."""
     dirs_cam = _homogeneous(px) @ K_inv.T

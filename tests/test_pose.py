@@ -16,6 +16,7 @@ from daemon.pose import (
     metric_pose,
     metric_poses,
     middle_offset,
+    middles_in_roi,
     outlines_px,
     paper_pose,
 )
@@ -92,6 +93,19 @@ def test_box_centre_is_the_middle_of_a_thick_part_seen_obliquely() -> None:
     depth = _flat_depth(pose, 30.0)
     p = metric_pose(rbox, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=20.0)
     assert p.position_mm == pytest.approx((*_seen_at((60 * 550 / 300, 60 * 550 / 300), 20.0), 30.0), abs=0.6)
+
+
+def test_a_poses_middle_is_seen_at_its_box_centre_in_the_roi() -> None:
+    """``middles_in_roi`` inverts the centre ray: an oblique, thick part with no end in the depth to move it."""
+    pose = _straight_down()
+    H = _roi_homography(pose)
+    rbox = np.array([60.0, 70.0, 70.0, 18.0, 20.0])
+    p = metric_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 30.0), K, pose, fallback_height_mm=0.0,
+                    part_thickness_mm=20.0)
+    assert middles_in_roi([p], H, K, pose, 20.0)[0] == pytest.approx(rbox[:2], abs=1e-6)
+    # a middle half a thickness lower would be seen nearer the camera's nadir (ROI centre 150, 150)
+    nearer = middles_in_roi([p], H, K, pose, 0.0)[0]
+    assert np.linalg.norm(nearer - 150.0) > np.linalg.norm(rbox[:2] - 150.0)
 
 
 def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
@@ -286,3 +300,23 @@ def test_boxes_off_along_the_pens_are_put_back_by_the_depth_on_generated_scenes(
                    for o, p in zip(f.objects, poses, strict=True) if o.visible_fraction > 0.95]
     assert len(errors) >= 15
     assert np.median(errors) <= 2.0  # the boxes alone: 5.5 mm
+
+
+def test_boxes_off_along_open_pens_centred_on_their_poses_come_back_to_their_labels(scenes: Path) -> None:
+    """What the perception cycle does with each box: centred on its pose, a box 3 px off along an open pen is back."""
+    rec = Recording(scenes)
+    off, back = [], []
+    for f in rec:
+        view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
+        gt = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
+        open_ = np.array([o.visible_fraction > 0.95 for o in f.objects])
+        boxes = gt.copy()
+        a = np.deg2rad(boxes[:, 4])
+        boxes[:, :2] += 3.0 * np.c_[np.cos(a), -np.sin(a)]
+        poses = metric_poses(boxes, np.linalg.inv(view.H), f.depth, f.K, view.pose, fallback_height_mm=20.0,
+                             part_thickness_mm=15.0)
+        centres = middles_in_roi(poses, view.H, f.K, view.pose, 15.0)
+        off += list(np.linalg.norm(boxes[open_, :2] - gt[open_, :2], axis=1))
+        back += list(np.linalg.norm(centres[open_] - gt[open_, :2], axis=1))
+    assert len(back) >= 15
+    assert np.median(back) <= 1.0 < np.median(off)
