@@ -286,37 +286,22 @@ def test_windowed_marker_search_finds_what_the_full_search_finds(scenes: Path) -
 
 def test_boxes_off_along_the_pens_are_put_back_by_the_depth_on_generated_scenes(scenes: Path) -> None:
     """Ground-truth boxes moved 3 px (5.5 mm) along their pens: where the pens lie in the open, their ends in the
-    depth put the pick point back."""
+    depth put the pick point back, and the box centred on its pose (as the perception cycle does) is back too."""
     rec = Recording(scenes)
-    errors = []
-    for f in rec:
-        view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
-        boxes = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
-        a = np.deg2rad(boxes[:, 4])
-        boxes[:, :2] += 3.0 * np.c_[np.cos(a), -np.sin(a)]
-        poses = metric_poses(boxes, np.linalg.inv(view.H), f.depth, f.K, view.pose, fallback_height_mm=20.0,
-                             part_thickness_mm=15.0)
-        errors += [np.linalg.norm(np.subtract(p.position_mm, o.position_mm))
-                   for o, p in zip(f.objects, poses, strict=True) if o.visible_fraction > 0.95]
-    assert len(errors) >= 15
-    assert np.median(errors) <= 2.0  # the boxes alone: 5.5 mm
-
-
-def test_boxes_off_along_open_pens_centred_on_their_poses_come_back_to_their_labels(scenes: Path) -> None:
-    """What the perception cycle does with each box: centred on its pose, a box 3 px off along an open pen is back."""
-    rec = Recording(scenes)
-    off, back = [], []
+    errors, back = [], []
     for f in rec:
         view = locate_roi(MarkerDetector(rec.info.board), f.color, f.K, None, 300)
         gt = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
-        open_ = np.array([o.visible_fraction > 0.95 for o in f.objects])
         boxes = gt.copy()
         a = np.deg2rad(boxes[:, 4])
         boxes[:, :2] += 3.0 * np.c_[np.cos(a), -np.sin(a)]
         poses = metric_poses(boxes, np.linalg.inv(view.H), f.depth, f.K, view.pose, fallback_height_mm=20.0,
                              part_thickness_mm=15.0)
-        centres = middles_in_roi(poses, view.H, f.K, view.pose, 15.0)
-        off += list(np.linalg.norm(boxes[open_, :2] - gt[open_, :2], axis=1))
-        back += list(np.linalg.norm(centres[open_] - gt[open_, :2], axis=1))
-    assert len(back) >= 15
-    assert np.median(back) <= 1.0 < np.median(off)
+        open_ = np.array([o.visible_fraction > 0.95 for o in f.objects])
+        errors += [np.linalg.norm(np.subtract(p.position_mm, o.position_mm))
+                   for o, p, k in zip(f.objects, poses, open_, strict=True) if k]
+        back += list(np.linalg.norm(middles_in_roi(poses, view.H, f.K, view.pose, 15.0)[open_] - gt[open_, :2],
+                                    axis=1))
+    assert len(errors) >= 15
+    assert np.median(errors) <= 2.0  # the boxes alone: 5.5 mm
+    assert np.median(back) <= 1.0  # px; the boxes alone: 3
