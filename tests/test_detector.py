@@ -214,8 +214,13 @@ def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path],
     assert report["score_threshold"] == 0.2 and report["nms_iou"] == load_card(card_path(tiny["int8"])).nms_iou
     assert sorted(report["ap11"]) == [f"0.{i}" for i in range(1, 10)]
     assert (plots / "pr_curves.png").is_file() and len(list(plots.glob("detections_*.png"))) == 2
+    # where to look first: the objects never found, each of their frames drawn (the worst matches: shipped model)
+    missed = report["never_found_objects"]
+    assert len(missed) == report["never_found"]["0.5"] > 0
+    assert {p.name for p in plots.glob("missed_*.png")} == {f"missed_{m['frame']}.png" for m in missed}
     card = json.loads(card_path(tiny["int8"]).read_text())
     assert card["metrics"]["data/metric"]["frames"] == 12
+    assert "never_found_objects" not in card["metrics"]["data/metric"]  # the card keeps figures, not lists
     Detector(tiny["int8"])  # recording metrics does not invalidate the model
 
 

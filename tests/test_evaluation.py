@@ -18,7 +18,7 @@ import tools.evaluation.report as report_mod
 from daemon.geometry.rbox import rbox_to_corners
 from tools.evaluation.ap import EvalFrame, ariou180, average_precision, match_frame, polygon_iou, voc_ap11
 from tools.evaluation.pose_errors import orientation_error_deg, pose_block
-from tools.evaluation.report import build_report, evaluate, plot_pr_curves, pr_curves, write_report
+from tools.evaluation.report import build_report, evaluate, hard_cases, plot_pr_curves, pr_curves, write_report
 
 
 def shapely_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -310,6 +310,17 @@ def test_objects_never_found_leave_out_the_difficult_and_count_unresolved_frames
     threshold the one true positive clears."""
     evaluation = evaluate(pose_frames(), shapely_iou, shapely_iou)
     assert evaluation.never_found[0.5] == 2 and evaluation.never_found[0.9] == 2
+
+
+def test_hard_cases_are_the_objects_never_found_and_the_worst_matches() -> None:
+    """Frame 0: its one true positive (5.10 mm off; the difficult object is no hard case); frame 1 unresolved."""
+    frames = pose_frames()
+    missed, worst = hard_cases(frames, evaluate(frames, shapely_iou, shapely_iou), worst=5)
+    assert [(c.frame, c.object) for c in missed] == [(1, 0), (1, 1)]
+    assert all(np.isnan(c.position_error_mm) for c in missed)
+    assert [(c.frame, c.object, c.score) for c in worst] == [(0, 0, 0.9)]
+    assert worst[0].position_error_mm == pytest.approx(np.sqrt(26.0))
+    assert hard_cases(frames, evaluate(frames, shapely_iou, shapely_iou), worst=0)[1] == []
 
 
 def test_report_without_any_match_keeps_the_shape() -> None:

@@ -97,6 +97,25 @@ def test_eval_threshold_leaves_the_daemons_detections_and_poses_as_they_are(dete
     assert compared > 20
 
 
+def test_eval_lists_and_draws_the_largest_position_errors(tmp_path: Path) -> None:
+    """``binpick eval --worst N``: the N matched objects farthest off, largest first, the first of them the
+    report's maximum, and with ``--plots`` a picture of each of their frames."""
+    import json
+
+    from tools.cli import main as cli
+
+    generate(tmp_path / "rec", 4, seed=5151, preset="paper", progress=False)
+    out, plots = tmp_path / "eval.json", tmp_path / "plots"
+    assert cli(["eval", "--dataset", str(tmp_path / "rec"), "--model", str(SHIPPED), "--json", str(out),
+                "--plots", str(plots), "--annotate", "0", "--worst", "3"]) == 0
+    report = json.loads(out.read_text())
+    worst = report["worst_position_errors"]
+    errors = [w["position_error_mm"] for w in worst]
+    assert len(worst) == 3 and errors == sorted(errors, reverse=True)
+    assert errors[0] == pytest.approx(report["pose"]["position_error_mm"]["max"], abs=0.01)
+    assert {p.name for p in plots.glob("worst_*.png")} == {f"worst_{w['frame']}.png" for w in worst}
+
+
 def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
     from tools.cli import main as cli
 

@@ -10,19 +10,28 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rboxes
+from daemon.annotate import GREEN, RED, WHITE, YELLOW, draw_rboxes, put_label, scale_rboxes
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.perception import Perception
 from daemon.recording import Recording, RecordingError
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
-from tools.evaluation.report import build_report, evaluate, plot_pr_curves, pr_curves, write_report
+from tools.evaluation.report import (
+    HardCase,
+    build_report,
+    evaluate,
+    hard_cases,
+    plot_pr_curves,
+    pr_curves,
+    write_report,
+)
 from tools.labels.rbox_set import read_rbox_set
 
 
@@ -33,6 +42,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-method", choices=("metric", "paper"), default="metric")
     parser.add_argument("--plots", help="folder for the PR curves and annotated detections")
     parser.add_argument("--annotate", type=int, default=6, help="annotated frames written with --plots")
+    parser.add_argument("--worst", type=int, default=10,
+                        help="matched objects with the largest position errors listed in the report (and, with "
+                             "--plots, drawn beside every frame with an object never found)")
     parser.add_argument("--score-threshold", type=float, default=0.05,
                         help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
                              "daemon uses the card's operating threshold)")
@@ -41,13 +53,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
 
 
-def _figure(roi: np.ndarray, frame: EvalFrame, label: str) -> np.ndarray:
-    """ROI ×2: ground truth (yellow), detections (green true / red false positive at ArIoU 0.5), scores."""
+def _figure(roi: np.ndarray, frame: EvalFrame, label: str, focus: Sequence[int] = (),
+            min_score: float = 0.0) -> np.ndarray:
+    """ROI ×2: ground truth (yellow), detections (green true / red false positive at ArIoU 0.5), scores.
+
+    With ``focus`` (ground-truth indices), those objects are labelled and the detections drawn are the ones
+    above ``min_score`` or overlapping them (ArIoU180 > 0.3): the boxes that explain what happened there.
+    """
     m = match_frame(frame.det_boxes, frame.det_scores, frame.gt_boxes, frame.gt_difficult, ariou180, 0.5)
     img = draw_rboxes(roi, frame.gt_boxes, color=YELLOW, scale=2.0)
+    shown = frame.det_scores >= min_score
+    if len(focus):
+        img = draw_rboxes(img, scale_rboxes(frame.gt_boxes[list(focus)], 2.0), color=WHITE, thickness=2,
+                          labels=[f"object {g}" for g in focus])
+        if len(frame.det_boxes):
+            shown |= (ariou180(frame.det_boxes, frame.gt_boxes[list(focus)]) > 0.3).any(axis=1)
     det = scale_rboxes(frame.det_boxes, 2.0)
     for ok in (True, False):
-        pick = m.tp.astype(bool) == ok
+        pick = (m.tp.astype(bool) == ok) & shown
         img = draw_rboxes(img, det[pick], color=GREEN if ok else RED, thickness=2,
                           labels=[f"{s:.2f}" for s in frame.det_scores[pick]])
     put_label(img, label, (8, 20), size=0.5)
@@ -55,7 +78,8 @@ def _figure(roi: np.ndarray, frame: EvalFrame, label: str) -> np.ndarray:
 
 
 def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
-                      ) -> tuple[list[EvalFrame], dict[str, list[float]]]:
+                      ) -> tuple[list[EvalFrame], list[str], dict[str, list[float]]]:
+    """Each labelled frame's evaluation input, its name (frame number) and the stage timings."""
     rec = Recording(args.dataset)
     perception = Perception(rec.info.board, detector, pose_method=args.pose_method, dist=rec.info.camera.dist)
     frames, timings = [], {}
@@ -77,10 +101,12 @@ def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path 
         frames.append(ef)
         if plots is not None and n < args.annotate and result.roi is not None:
             cv2.imwrite(str(plots / f"detections_{i:06d}.png"), _figure(result.roi, ef, f"frame {i}"))
-    return frames, timings
+    return frames, [f"{i:06d}" for i in labelled], timings
 
 
-def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None) -> list[EvalFrame]:
+def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
+                 ) -> tuple[list[EvalFrame], list[str]]:
+    """Each image's evaluation input and its name."""
     rs = read_rbox_set(args.dataset)
     frames = []
     for n, item in enumerate(tqdm(rs.images, desc="eval", unit="image", disable=None)):
@@ -93,7 +119,36 @@ def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | Non
         frames.append(ef)
         if plots is not None and n < args.annotate:
             cv2.imwrite(str(plots / f"detections_{item.image.stem}.png"), _figure(roi, ef, item.image.name))
-    return frames
+    return frames, [item.image.stem for item in rs.images]
+
+
+def _roi(args: argparse.Namespace, detector: Detector, name: str) -> np.ndarray | None:
+    """The ROI image of one frame (recording frame number) or image (``.rbox`` stem) of the data set."""
+    if (Path(args.dataset) / "recording.json").is_file():
+        rec = Recording(args.dataset)
+        f = rec.read(int(name))
+        return Perception(rec.info.board, detector, dist=rec.info.camera.dist).process(f.color, f.depth, f.K).roi
+    item = next(i for i in read_rbox_set(args.dataset).images if i.image.stem == name)
+    return cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+
+
+def _hard_case_figures(args: argparse.Namespace, detector: Detector, plots: Path, frames: list[EvalFrame],
+                       names: list[str], missed: list[HardCase], worst: list[HardCase]) -> None:
+    """``missed_<frame>.png`` for every frame with an object never found, ``worst_<frame>.png`` for the frames of
+    the largest position errors: the pictures to look at first when improving a model."""
+    for prefix, cases in (("missed", missed), ("worst", worst)):
+        by_frame: dict[int, list[HardCase]] = {}
+        for c in cases:
+            by_frame.setdefault(c.frame, []).append(c)
+        for n, cs in by_frame.items():
+            roi = _roi(args, detector, names[n])
+            if roi is None:
+                continue
+            what = ", ".join(f"object {c.object}" + (f" {c.position_error_mm:.1f} mm off"
+                                                     if np.isfinite(c.position_error_mm) else "") for c in cs)
+            label = f"{names[n]}: " + ("never found: " if prefix == "missed" else "") + what
+            figure = _figure(roi, frames[n], label, [c.object for c in cs], detector.sure_score)
+            cv2.imwrite(str(plots / f"{prefix}_{names[n]}.png"), figure)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -108,9 +163,9 @@ def main(args: argparse.Namespace) -> int:
                             nms_iou=args.nms_iou)
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         if is_recording:
-            frames, timings = _recording_frames(args, detector, plots)
+            frames, names, timings = _recording_frames(args, detector, plots)
         else:
-            frames, timings = _rbox_frames(args, detector, plots), {}
+            (frames, names), timings = _rbox_frames(args, detector, plots), {}
     except (ModelError, RecordingError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -119,11 +174,17 @@ def main(args: argparse.Namespace) -> int:
     report["score_threshold"] = detector.score_threshold
     report["nms_iou"] = detector.nms_iou
     report["never_found"] = {f"{t:.1f}": n for t, n in evaluation.never_found.items()}
+    missed, worst = hard_cases(frames, evaluation, args.worst)
+    report["never_found_objects"] = [{"frame": names[c.frame], "object": c.object} for c in missed]
+    if is_recording:
+        report["worst_position_errors"] = [{"frame": names[c.frame], "object": c.object, "score": round(c.score, 3),
+                                            "position_error_mm": round(c.position_error_mm, 2)} for c in worst]
     if timings:
         report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
     write_report(args.json, report)
     if plots is not None:
         plot_pr_curves(pr_curves(evaluation), plots / "pr_curves.png")
+        _hard_case_figures(args, detector, plots, frames, names, missed, worst)
     ap = report["ap11"]
     pose = report["pose"]
     print(f"{report['frames']} frames, {report['objects']} objects ({report['difficult']} difficult), "
@@ -142,5 +203,6 @@ def main(args: argparse.Namespace) -> int:
         path = card_path(args.model)
         card = load_card(path)
         key = f"{Path(args.dataset).name}/{report['pose_method']}"
-        write_card(dataclasses.replace(card, metrics={**card.metrics, key: report}), path)
+        figures = {k: v for k, v in report.items() if k not in ("never_found_objects", "worst_position_errors")}
+        write_card(dataclasses.replace(card, metrics={**card.metrics, key: figures}), path)  # figures, not lists
     return 0

@@ -71,14 +71,45 @@ def _pose(frames: Sequence[EvalFrame], matches: Sequence[FrameMatch]) -> dict[st
     return pose_block(*(np.concatenate(column) for column in zip(*pairs, strict=True)))
 
 
+def _unmatched(frame: EvalFrame, match: FrameMatch) -> np.ndarray:
+    """Indices of the frame's non-difficult ground-truth objects that no detection of ``match`` took."""
+    found = np.zeros(len(frame.gt_boxes), bool)
+    found[match.gt_index[match.tp]] = True
+    return np.flatnonzero(~found & ~frame.gt_difficult)
+
+
 def never_found(frames: Sequence[EvalFrame], result: APResult) -> int:
     """How many non-difficult ground-truth objects of ``frames`` no detection of ``result`` matched."""
-    missed = 0
-    for f, m in zip(frames, result.matches, strict=True):
-        found = np.zeros(len(f.gt_boxes), bool)
-        found[m.gt_index[m.tp]] = True
-        missed += int(np.count_nonzero(~found & ~f.gt_difficult))
-    return missed
+    return sum(len(_unmatched(f, m)) for f, m in zip(frames, result.matches, strict=True))
+
+
+@dataclass(frozen=True)
+class HardCase:
+    """An object to look at when improving a model: never matched, or matched with a large position error."""
+
+    frame: int
+    """Position of its frame in the evaluated sequence."""
+    object: int
+    position_error_mm: float = float("nan")
+    """Of its matched detection (NaN: never matched)."""
+    score: float = float("nan")
+
+
+def hard_cases(frames: Sequence[EvalFrame], evaluation: Evaluation, worst: int = 10
+               ) -> tuple[list[HardCase], list[HardCase]]:
+    """The non-difficult objects never matched at the pose threshold (ArIoU180 0.5), and the ``worst`` matched
+    ones with the largest position errors, largest first (none for frames without poses)."""
+    missed, matched = [], []
+    for n, (f, m) in enumerate(zip(frames, evaluation.ap11[POSE_THRESHOLD].matches, strict=True)):
+        missed += [HardCase(n, int(g)) for g in _unmatched(f, m)]
+        if f.det_position_mm is None or f.gt_position_mm is None:
+            continue
+        for d in np.flatnonzero(m.tp):
+            g = int(m.gt_index[d])
+            error = float(np.linalg.norm(f.det_position_mm[d] - f.gt_position_mm[g]))
+            matched.append(HardCase(n, g, error, float(f.det_scores[d])))
+    matched.sort(key=lambda c: -c.position_error_mm)
+    return missed, matched[:worst]
 
 
 def evaluate(frames: Sequence[EvalFrame], ariou: OverlapFn = ariou180, iou: OverlapFn = polygon_iou) -> Evaluation:
