@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -20,6 +20,7 @@ from tqdm import tqdm
 from daemon.annotate import GREEN, RED, WHITE, YELLOW, draw_rboxes, put_label, scale_rboxes
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
+from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.perception import Perception
 from daemon.recording import Recording, RecordingError
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
@@ -43,8 +44,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", help="folder for the PR curves and annotated detections")
     parser.add_argument("--annotate", type=int, default=6, help="annotated frames written with --plots")
     parser.add_argument("--worst", type=int, default=10,
-                        help="matched objects with the largest position errors listed in the report (and, with "
-                             "--plots, drawn beside every frame with an object never found)")
+                        help="matched objects with the largest position errors listed in the report (with --plots, "
+                             "their frames are drawn, as are the frames of every object never found)")
     parser.add_argument("--score-threshold", type=float, default=0.05,
                         help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
                              "daemon uses the card's operating threshold)")
@@ -122,26 +123,33 @@ def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | Non
     return frames, [item.image.stem for item in rs.images]
 
 
-def _roi(args: argparse.Namespace, detector: Detector, name: str) -> np.ndarray | None:
-    """The ROI image of one frame (recording frame number) or image (``.rbox`` stem) of the data set."""
-    if (Path(args.dataset) / "recording.json").is_file():
-        rec = Recording(args.dataset)
-        f = rec.read(int(name))
-        return Perception(rec.info.board, detector, dist=rec.info.camera.dist).process(f.color, f.depth, f.K).roi
-    item = next(i for i in read_rbox_set(args.dataset).images if i.image.stem == name)
-    return cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+def _roi_reader(dataset: str, size_px: int) -> Callable[[str], np.ndarray | None]:
+    """A function giving the ROI image of one frame (recording frame number) or image (``.rbox`` stem) of the
+    data set: markers and warp only, the detections being those already evaluated."""
+    if (Path(dataset) / "recording.json").is_file():
+        rec = Recording(dataset)
+        markers = MarkerDetector(rec.info.board)
+
+        def recorded(name: str) -> np.ndarray | None:
+            f = rec.read(int(name))
+            view = locate_roi(markers, f.color, f.K, rec.info.camera.dist, size_px)
+            return None if view is None else warp_roi(f.color, view.H, size_px)
+        return recorded
+    images = {item.image.stem: item.image for item in read_rbox_set(dataset).images}
+    return lambda name: cv2.imread(str(images[name]), cv2.IMREAD_COLOR)
 
 
 def _hard_case_figures(args: argparse.Namespace, detector: Detector, plots: Path, frames: list[EvalFrame],
                        names: list[str], missed: list[HardCase], worst: list[HardCase]) -> None:
     """``missed_<frame>.png`` for every frame with an object never found, ``worst_<frame>.png`` for the frames of
     the largest position errors: the pictures to look at first when improving a model."""
+    roi_of = _roi_reader(args.dataset, detector.size)
     for prefix, cases in (("missed", missed), ("worst", worst)):
         by_frame: dict[int, list[HardCase]] = {}
         for c in cases:
             by_frame.setdefault(c.frame, []).append(c)
         for n, cs in by_frame.items():
-            roi = _roi(args, detector, names[n])
+            roi = roi_of(names[n])
             if roi is None:
                 continue
             what = ", ".join(f"object {c.object}" + (f" {c.position_error_mm:.1f} mm off"
