@@ -228,3 +228,5 @@ def test_eval_command_reports_a_bad_model_clearly(tmp_path: Path, capsys: pytest
     assert cli(["eval", "--dataset", str(tmp_path), "--model", str(tmp_path / "x.onnx"),
                 "--json", str(tmp_path / "o.json")]) == 1
     assert "model file missing" in capsys.readouterr().err
+    assert cli(["eval", "--dataset", str(tmp_path), "--json", str(tmp_path / "o.json"), "--worst", "-1"]) == 2
+    assert "--worst -1" in capsys.readouterr().err and not (tmp_path / "o.json").exists()

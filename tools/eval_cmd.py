@@ -163,6 +163,9 @@ def main(args: argparse.Namespace) -> int:
     if Path(args.json).resolve() == card_path(args.model).resolve():
         print(f"error: --json {args.json} would overwrite the model's card; choose another file", file=sys.stderr)
         return 2
+    if args.worst < 0:
+        print(f"error: --worst {args.worst}: the number of worst matches to list must be 0 or more", file=sys.stderr)
+        return 2
     plots = Path(args.plots) if args.plots else None
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
