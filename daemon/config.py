@@ -102,6 +102,9 @@ class DetectorConfig:
     """Operating confidence threshold; 0 uses the model card's."""
     nms_iou: float = 0.0
     """Rotated-NMS IoU threshold; 0 uses the model card's."""
+    nms_iou_unsure: float = 0.0
+    """Rotated-NMS IoU threshold for boxes at or below the card's operating threshold (matters only with a lower
+    ``score_threshold``); 0 uses the model card's."""
 
 
 @dataclass(frozen=True)
@@ -211,6 +214,11 @@ def load_config(path: str | Path) -> Config:
     for key in ("part_thickness_mm", "part_length_mm"):
         if (value := getattr(config.pose, key)) < 0:
             raise ConfigError(path, f"pose.{key}", f"expected a number >= 0, got {value}")
+    for key, top in (("score_threshold", "< 1"), ("nms_iou", "<= 1"), ("nms_iou_unsure", "<= 1")):
+        value = getattr(config.detector, key)
+        if value < 0.0 or value > 1.0 or (value == 1.0 and top == "< 1"):
+            raise ConfigError(path, f"detector.{key}", f"expected 0 (the card's) or a number > 0 and {top}, "
+                                                       f"got {value}")
     return config
 
 

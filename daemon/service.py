@@ -94,7 +94,7 @@ class Service:
         self.config = config
         d = config.detector
         self.detector = Detector(d.model, threads=d.threads, score_threshold=d.score_threshold or None,
-                                 nms_iou=d.nms_iou or None)
+                                 nms_iou=d.nms_iou or None, nms_iou_unsure=d.nms_iou_unsure or None)
         self.calibration: Calibration | None = self._load_calibration()
         self.perception = self._perception()
         self.grabber = FrameGrabber(camera_factory or (lambda: make_camera(config.camera)),

@@ -237,6 +237,9 @@ def test_missing_marker_ids(tmp_path: Path) -> None:
     ("[board]\nmarker_size_mm = -48\n", "board.marker_size_mm", "positive"),
     ("[roi]\nsize_px = 16\n", "roi.size_px", "expected an integer >= 32, got 16"),
     ("[pose]\npart_length_mm = -130\n", "pose.part_length_mm", "expected a number >= 0, got -130"),
+    ("[detector]\nscore_threshold = 1.0\n", "detector.score_threshold", "number > 0 and < 1, got 1.0"),
+    ("[detector]\nnms_iou_unsure = 1.5\n", "detector.nms_iou_unsure", "number > 0 and <= 1, got 1.5"),
+    ("[detector]\nnms_iou = -0.1\n", "detector.nms_iou", "number > 0 and <= 1, got -0.1"),
 ])
 def test_out_of_range(tmp_path: Path, text: str, key: str, expected: str) -> None:
     path, e = config_error(tmp_path, text)

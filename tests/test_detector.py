@@ -172,6 +172,18 @@ def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> No
     with pytest.raises(ModelError, match="colour: unknown key"):
         Detector(model)
     _refused_with_card(tiny["fp32"], tmp_path / "d", "input shape", input_size_px=320)
+    _refused_with_card(tiny["fp32"], tmp_path / "e", r"nms_iou_unsure: expected an IoU from nms_iou \(0.3\) to 1",
+                       nms_iou=0.3, nms_iou_unsure=0.2)
+    _refused_with_card(tiny["fp32"], tmp_path / "f", "score_threshold: expected a score between 0 and 1",
+                       score_threshold=1.5)
+
+
+def test_the_unsure_nms_comes_from_the_card_and_is_never_stricter_than_the_nms(tiny: dict[str, Path]) -> None:
+    card = load_card(card_path(tiny["fp32"]))
+    assert card.nms_iou_unsure == 0.4  # export's default
+    assert Detector(tiny["fp32"]).nms_iou_unsure == 0.4
+    assert Detector(tiny["fp32"], nms_iou_unsure=0.6).nms_iou_unsure == 0.6
+    assert Detector(tiny["fp32"], nms_iou=0.5).nms_iou_unsure == 0.5
 
 
 def test_postprocess_recovers_boxes_from_ideal_outputs() -> None:
@@ -211,7 +223,9 @@ def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path],
     assert set(report) >= {"frames", "objects", "difficult", "detections", "ap11", "ap11_polygon_iou50", "pose",
                            "model", "pose_method"}
     assert report["frames"] == 12 and report["pose_method"] == "metric"
-    assert report["score_threshold"] == 0.2 and report["nms_iou"] == load_card(card_path(tiny["int8"])).nms_iou
+    card = load_card(card_path(tiny["int8"]))
+    assert report["score_threshold"] == 0.2 and report["nms_iou"] == card.nms_iou
+    assert report["nms_iou_unsure"] == card.nms_iou_unsure
     assert sorted(report["ap11"]) == [f"0.{i}" for i in range(1, 10)]
     assert (plots / "pr_curves.png").is_file() and len(list(plots.glob("detections_*.png"))) == 2
     # where to look first: the objects never found, each of their frames drawn (the worst matches: shipped model)

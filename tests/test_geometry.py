@@ -433,12 +433,15 @@ def test_iou_exceeds_on_boxes_equal_up_to_a_half_turn() -> None:
 # --- rotated NMS ------------------------------------------------------------------------------------------------
 
 
-def reference_nms(boxes: np.ndarray, scores: np.ndarray, threshold: float, classes: np.ndarray) -> list[int]:
-    """Greedy NMS by definition: a box is kept iff no kept box of its class with a higher rank overlaps it too much."""
+def reference_nms(boxes: np.ndarray, scores: np.ndarray, threshold: float, classes: np.ndarray,
+                  sure_score: float = 0.0, unsure_iou: float | None = None) -> list[int]:
+    """Greedy NMS by definition: a box is kept iff no kept box of its class with a higher rank overlaps it too much
+    (more than ``unsure_iou`` for a box scoring at most ``sure_score``)."""
     iou = np.array([[shapely_iou(a, b) for b in boxes] for a in boxes])
     kept: list[int] = []
     for i in sorted(range(len(boxes)), key=lambda k: (-scores[k], k)):
-        if not any(classes[k] == classes[i] and iou[i, k] > threshold for k in kept):
+        limit = unsure_iou if unsure_iou is not None and scores[i] <= sure_score else threshold
+        if not any(classes[k] == classes[i] and iou[i, k] > limit for k in kept):
             kept.append(i)
     return kept
 
@@ -504,6 +507,42 @@ def test_nms_matches_the_greedy_definition_on_random_scenes() -> None:
         assert len(set(kept.tolist())) == len(kept)
 
 
+def test_looser_nms_below_the_sure_score_keeps_a_weak_neighbour_and_leaves_the_sure_boxes() -> None:
+    """A weak box beside a sure one (IoU 0.35) survives a 0.4 rule below 0.5, a sure one at the same overlap
+    does not, and above 0.5 the result is plain NMS."""
+    boxes = np.array([[100, 100, 70, 18, 0], [100, 108, 70, 18, 0], [100, 92, 70, 18, 0]], float)
+    assert 0.3 < shapely_iou(boxes[0], boxes[1]) < 0.4
+    scores = np.array([0.9, 0.3, 0.7])
+    assert rotated_nms(boxes, scores, 0.3).tolist() == [0]
+    assert rotated_nms(boxes, scores, 0.3, sure_score=0.5, unsure_iou=0.4).tolist() == [0, 1]
+    keep, voted = nms_with_voting(boxes, scores, 0.3, 0.6, sure_score=0.5, unsure_iou=0.4)
+    assert keep.tolist() == [0, 1]
+    np.testing.assert_allclose(voted, boxes[[0, 1]])
+
+
+def test_looser_nms_matches_the_definition_and_any_cut_above_the_sure_score_is_plain_nms() -> None:
+    """On random clusters: the two-rule greedy NMS by definition (shapely IoU); the boxes it keeps above any score
+    are what the same NMS keeps of the candidates above that score (a detector cut at a threshold gives the
+    PR curve's point), and above the sure score exactly plain NMS's."""
+    rng = np.random.default_rng(29)
+    centres = rng.uniform(0, 300, (20, 2))
+    n = 120
+    pick = rng.integers(0, 20, n)
+    boxes = np.column_stack([centres[pick] + rng.normal(0, 5, (n, 2)), rng.normal(70, 4, n), rng.normal(18, 2, n),
+                             rng.normal(0, 15, n) + 9.0 * pick])
+    scores = np.round(rng.uniform(0, 1, n), 2)
+    classes = np.zeros(n, np.int64)
+    kept = rotated_nms(boxes, scores, 0.3, sure_score=0.5, unsure_iou=0.45)
+    assert kept.tolist() == reference_nms(boxes, scores, 0.3, classes, 0.5, 0.45)
+    plain = rotated_nms(boxes, scores, 0.3)
+    assert len(kept) > len(plain)
+    assert kept[scores[kept] > 0.5].tolist() == plain[scores[plain] > 0.5].tolist()
+    for cut in (0.2, 0.4, 0.6):
+        above = np.flatnonzero(scores > cut)
+        sub = above[rotated_nms(boxes[above], scores[above], 0.3, sure_score=0.5, unsure_iou=0.45)]
+        assert sub.tolist() == kept[scores[kept] > cut].tolist()
+
+
 # --- box voting -------------------------------------------------------------------------------------------------
 
 
@@ -537,13 +576,13 @@ def test_voting_includes_duplicates_an_earlier_box_suppressed() -> None:
 
 
 def test_candidates_at_or_below_the_vote_floor_do_not_vote() -> None:
-    """With ``min_vote_score`` at the operating threshold, a sure box is what a detector cut at that threshold
+    """With ``sure_score`` at the operating threshold, a sure box is what a detector cut at that threshold
     would give: the 0.3 and 0.5 candidates stay out of the 0.9 box's mean. A box below the floor is voted on by
     all its duplicates."""
     boxes = np.array([[100, 100, 70, 18, 0], [102, 100, 70, 18, 0], [104, 100, 70, 18, 0], [106, 100, 70, 18, 0],
                       [200, 200, 70, 18, 0], [202, 200, 70, 18, 0]], float)
     scores = np.array([0.9, 0.3, 0.5, 0.7, 0.2, 0.1])
-    keep, voted = nms_with_voting(boxes, scores, 0.3, 0.6, min_vote_score=0.5)
+    keep, voted = nms_with_voting(boxes, scores, 0.3, 0.6, sure_score=0.5)
     _, above = nms_with_voting(boxes[[0, 3]], scores[[0, 3]], 0.3, 0.6)
     assert keep.tolist() == [0, 4]
     np.testing.assert_allclose(voted[0], above[0])

@@ -50,6 +50,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
                              "daemon uses the card's operating threshold)")
     parser.add_argument("--nms-iou", type=float, help="rotated-NMS IoU threshold (default: the model card's)")
+    parser.add_argument("--nms-iou-unsure", type=float,
+                        help="rotated-NMS IoU threshold at or below the card's operating threshold (default: "
+                             "the card's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
 
@@ -171,7 +174,7 @@ def main(args: argparse.Namespace) -> int:
         plots.mkdir(parents=True, exist_ok=True)
     try:
         detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold,
-                            nms_iou=args.nms_iou)
+                            nms_iou=args.nms_iou, nms_iou_unsure=args.nms_iou_unsure)
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         if is_recording:
             frames, names, timings = _recording_frames(args, detector, plots)
@@ -184,6 +187,7 @@ def main(args: argparse.Namespace) -> int:
     report = build_report(evaluation, model=str(args.model), pose_method=args.pose_method if is_recording else "none")
     report["score_threshold"] = detector.score_threshold
     report["nms_iou"] = detector.nms_iou
+    report["nms_iou_unsure"] = detector.nms_iou_unsure
     report["never_found"] = {f"{t:.1f}": n for t, n in evaluation.never_found.items()}
     missed, worst = hard_cases(frames, evaluation, args.worst)
     report["never_found_objects"] = [{"frame": names[c.frame], "object": c.object} for c in missed]

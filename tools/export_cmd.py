@@ -10,6 +10,9 @@ import argparse
 import sys
 from pathlib import Path
 
+UNSURE_NMS_IOU = 0.4
+"""The NMS IoU below the operating threshold unless told (the shipped model's; docs/detector.md)."""
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a training checkpoint (best.pt)")
@@ -19,6 +22,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", help="model name in the card (default: the output file name)")
     parser.add_argument("--score-threshold", type=float, default=0.5, help="operating confidence threshold")
     parser.add_argument("--nms-iou", type=float, default=0.3, help="rotated-NMS IoU threshold")
+    parser.add_argument("--nms-iou-unsure", type=float,
+                        help="rotated-NMS IoU threshold for boxes at or below the operating threshold (default: 0.4, "
+                             "or --nms-iou if higher; equal to --nms-iou: one threshold for all)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -40,15 +46,16 @@ def main(args: argparse.Namespace) -> int:
     name = args.name or out.name
     fp32 = out.with_suffix(".onnx")
     export_onnx(model, fp32, size)
-    write_model(fp32, name=name, precision="fp32", meta=meta, score_threshold=args.score_threshold,
-                nms_iou=args.nms_iou)
+    thresholds = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
+                  "nms_iou_unsure": max(args.nms_iou, UNSURE_NMS_IOU) if args.nms_iou_unsure is None
+                  else args.nms_iou_unsure}
+    write_model(fp32, name=name, precision="fp32", meta=meta, **thresholds)
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:
         samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]),
                                    with_height=meta["in_channels"] == 4)
         int8 = out.with_name(out.name + ".int8.onnx")
         quantize_int8(fp32, int8, calibration_inputs(samples, args.calib_images))
-        write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, score_threshold=args.score_threshold,
-                    nms_iou=args.nms_iou)
+        write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, **thresholds)
         print(f"wrote {int8} ({int8.stat().st_size / 1e6:.1f} MB) and its card")
     return 0

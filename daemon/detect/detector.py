@@ -31,7 +31,7 @@ class Detector:
     """Detects rotated boxes in ROI images with a verified ONNX model."""
 
     def __init__(self, model_path: str | Path, *, threads: int = 2, score_threshold: float | None = None,
-                 nms_iou: float | None = None) -> None:
+                 nms_iou: float | None = None, nms_iou_unsure: float | None = None) -> None:
         self.model_path = Path(model_path)
         if not self.model_path.is_file():
             raise ModelError(f"{self.model_path}: model file missing")
@@ -49,12 +49,16 @@ class Detector:
         self.priors = make_priors(self.card.priors)
         self.score_threshold = self.card.score_threshold if score_threshold is None else score_threshold
         self.nms_iou = self.card.nms_iou if nms_iou is None else nms_iou
+        unsure = self.card.nms_iou_unsure if nms_iou_unsure is None else nms_iou_unsure
+        self.nms_iou_unsure = self.nms_iou if unsure is None else max(unsure, self.nms_iou)
+        """The NMS IoU for boxes scoring at most :attr:`sure_score`: the card's, never stricter than ``nms_iou``."""
         self._input = self.session.get_inputs()[0].name
 
     @property
     def sure_score(self) -> float:
         """The card's operating threshold: detections scoring above it vote in NMS and hide the depth of
-        parts under them, so the boxes and poses ``binpick eval`` measures at a low threshold are the daemon's."""
+        parts under them, and the looser NMS (:attr:`nms_iou_unsure`) applies below it, so the boxes and poses
+        ``binpick eval`` measures at a low threshold are the daemon's."""
         return self.card.score_threshold
 
     @property
@@ -97,7 +101,7 @@ class Detector:
     def decode(self, loc: np.ndarray, conf: np.ndarray) -> Detections:
         """Detections from raw outputs (thresholds from the card unless overridden)."""
         return postprocess(loc, conf, self.priors, self.card.variances, score_threshold=self.score_threshold,
-                           nms_iou=self.nms_iou, min_vote_score=self.sure_score)
+                           nms_iou=self.nms_iou, sure_score=self.sure_score, nms_iou_unsure=self.nms_iou_unsure)
 
     def detect(self, roi: np.ndarray, height: np.ndarray | None = None) -> Detections:
         """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one)."""

@@ -46,6 +46,10 @@ class ModelCard:
     input_layout: str = INPUT_LAYOUTS[3]
     score_threshold: float = 0.5
     nms_iou: float = 0.3
+    nms_iou_unsure: float | None = None
+    """Rotated-NMS IoU for the boxes scoring at most ``score_threshold`` (None: ``nms_iou``): a looser one there
+    keeps a second part's weak boxes beside a sure one, for a lower threshold and for ``binpick eval``'s PR
+    curve, while the boxes above the threshold stay exactly as they are."""
     gflops: float = 0.0
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
@@ -79,6 +83,13 @@ def load_card(path: str | Path) -> ModelCard:
         raise ModelError(f"{path}: priors: {e}") from None
     if not card.classes:
         raise ModelError(f"{path}: classes: expected at least one class name")
+    if not 0.0 < card.score_threshold < 1.0:
+        raise ModelError(f"{path}: score_threshold: expected a score between 0 and 1, got {card.score_threshold}")
+    if not 0.0 < card.nms_iou <= 1.0:
+        raise ModelError(f"{path}: nms_iou: expected an IoU in (0, 1], got {card.nms_iou}")
+    if card.nms_iou_unsure is not None and not card.nms_iou <= card.nms_iou_unsure <= 1.0:
+        raise ModelError(f"{path}: nms_iou_unsure: expected an IoU from nms_iou ({card.nms_iou}) to 1, "
+                         f"got {card.nms_iou_unsure}")
     if card.input_channels not in INPUT_LAYOUTS:
         raise ModelError(f"{path}: input_channels: expected 3 (BGR) or 4 (BGR + height), got {card.input_channels}")
     return card

@@ -41,13 +41,15 @@ def class_probabilities(logits: np.ndarray) -> np.ndarray:
 
 
 def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, variances: Sequence[float], *,
-                score_threshold: float, nms_iou: float, vote_iou: float | None = VOTE_IOU, min_vote_score: float = 0.0,
-                max_detections: int = 100, pre_nms_top_k: int = 1000) -> Detections:
+                score_threshold: float, nms_iou: float, vote_iou: float | None = VOTE_IOU, sure_score: float = 0.0,
+                nms_iou_unsure: float | None = None, max_detections: int = 100, pre_nms_top_k: int = 1000
+                ) -> Detections:
     """Detections of one image from its offsets (P, 5) and class logits (P, C + 1).
 
     Each box kept by NMS is refined by box voting over the candidates that overlap it by more than
-    ``vote_iou`` (None: the NMS winners as they are); a box scoring above ``min_vote_score`` only by those
-    scoring above it too (:func:`nms_with_voting`).
+    ``vote_iou`` (None: the NMS winners as they are); a box scoring above ``sure_score`` only by those
+    scoring above it too (:func:`nms_with_voting`). Boxes scoring at most ``sure_score`` are suppressed only
+    above ``nms_iou_unsure`` (None: ``nms_iou``), so the sure boxes stay as they are.
     """
     if logits.shape[1] == 2:  # one class: the softmax of two logits is a sigmoid of their difference
         margin = logits[:, 1] - logits[:, 0]
@@ -70,8 +72,9 @@ def postprocess(loc: np.ndarray, logits: np.ndarray, priors: np.ndarray, varianc
         cand, cls, cand_scores = cand[top], cls[top], cand_scores[top]
     boxes = decode(loc[cand], priors[cand], variances)
     if vote_iou is None:
-        keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls)
+        keep = rotated_nms(boxes, cand_scores, nms_iou, max_output=max_detections, class_ids=cls,
+                           sure_score=sure_score, unsure_iou=nms_iou_unsure)
         return Detections(boxes[keep], cand_scores[keep], cls[keep])
     keep, voted = nms_with_voting(boxes, cand_scores, nms_iou, vote_iou, max_output=max_detections, class_ids=cls,
-                                  min_vote_score=min_vote_score)
+                                  sure_score=sure_score, unsure_iou=nms_iou_unsure)
     return Detections(voted, cand_scores[keep], cls[keep])

@@ -73,7 +73,7 @@ def calibration_inputs(samples: list[RoiSample], count: int, seed: int = 0) -> l
 
 
 def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], score_threshold: float,
-                nms_iou: float) -> ModelCard:
+                nms_iou: float, nms_iou_unsure: float | None = None) -> ModelCard:
     """Write the card of an exported ONNX file (sha256 of the file as written)."""
     cfg = meta["config"]
     channels = int(meta["in_channels"])
@@ -82,6 +82,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
         backbone=meta["backbone"], priors=PriorConfig(**meta["priors"]), classes=list(meta["classes"]),
         input_size_px=int(meta["priors"]["image_size"]), input_channels=channels,
         input_layout=INPUT_LAYOUTS[channels], score_threshold=score_threshold, nms_iou=nms_iou,
+        nms_iou_unsure=nms_iou_unsure,
         gflops=round(float(meta["gflops"]), 3),
         training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
