@@ -103,28 +103,6 @@ def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) 
     assert (tiny["run"] / "last.pt").is_file() and tiny["best"].is_file()
 
 
-def test_weight_average_is_validated_checkpointed_exported_and_resumed(tiny: dict[str, Path],
-                                                                       tmp_path: Path) -> None:
-    """With ``--ema`` the checkpoint's ``model`` (what export and validation use) is the running average, the
-    trained weights travel beside it, and a resumed run goes on averaging from where it stopped."""
-    import torch
-
-    cfg = TrainConfig(data=[str(tiny["data"])], out=str(tmp_path / "run"), width=8, epochs=2, batch_size=4,
-                      lr=3e-3, val_fraction=0.2, seed=1, ema=0.9, max_minutes=0.0)  # stops after epoch 1
-    train(cfg)
-    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
-    steps = int(ck["averaged"]["n_averaged"])
-    assert steps > 1 and len(ck["history"]) == 1
-    weights = [k for k, v in ck["model"].items() if v.dtype.is_floating_point and v.ndim == 4]
-    assert weights and not any(torch.equal(ck["model"][k], ck["trained_model"][k]) for k in weights)
-    model, _ = load_checkpoint(tmp_path / "run" / "last.pt")
-    assert all(torch.equal(model.state_dict()[k], ck["model"][k]) for k in weights)
-    train(TrainConfig(**{**cfg.__dict__, "max_minutes": None}), resume=str(tmp_path / "run" / "last.pt"))
-    again = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
-    assert int(again["averaged"]["n_averaged"]) == 2 * steps and len(again["history"]) == 2
-    assert cli(["train", "--data", str(tiny["data"]), "--out", str(tmp_path / "x"), "--ema", "1.0"]) == 2
-
-
 def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
     model, _ = load_checkpoint(tiny["best"])
     roi = np.random.default_rng(0).integers(0, 255, (300, 300, 3), dtype=np.uint8)

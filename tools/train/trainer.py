@@ -54,9 +54,6 @@ class TrainConfig:
     """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     quality_focal: bool = False
     """Train each positive's score towards its predicted box's ArIoU with the truth, not 1 (quality focal loss)."""
-    ema: float = 0.0
-    """Decay per step of an exponential moving average of the weights (and batch-norm statistics), which is
-    validated, checkpointed as ``model`` and exported instead of the last step's weights; 0: none."""
     command: str = ""
 
 
@@ -153,7 +150,6 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     priors = make_priors(cfg.priors)
     per_level = [len(level) * len(cfg.priors.angles()) for level in cfg.priors.sizes]
     model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width, 4 if cfg.height_channel else 3)
-    averaged = _averaged(model, cfg.ema)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = (len(train_set) + cfg.batch_size - 1) // cfg.batch_size
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
@@ -162,9 +158,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     start_epoch, best_ap = 1, -1.0
     if resume:
         ck = torch.load(resume, weights_only=False)
-        model.load_state_dict(ck.get("trained_model", ck["model"]))
-        if averaged is not None:
-            averaged.load_state_dict(ck["averaged"])
+        model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         history = [EpochStats(**h) for h in ck["history"]]
@@ -192,13 +186,10 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             loss.backward()
             opt.step()
             sched.step()
-            if averaged is not None:
-                averaged.update_parameters(model)
             sums += (conf_l.item() * len(imgs), loc_l.item() * len(imgs))
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
-        shipped = model if averaged is None else averaged.module
-        vc, vl, ap50, ap70 = evaluate_rois(shipped, val_set, priors, min_visible=cfg.min_visible,
+        vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
                                            background_below=cfg.background_below, quality_focal=cfg.quality_focal)
         stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
         history.append(stats)
@@ -206,13 +197,11 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
               f"loc {vl:.3f} AP50 {ap50:.3f} AP70 {ap70:.3f} | {stats.seconds:.0f} s", flush=True)
         improved = ap50 + ap70 > best_ap
         best_ap = max(best_ap, ap50 + ap70)
-        payload = {"model": shipped.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+        payload = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                    "epoch": epoch, "best_ap": best_ap, "history": [asdict(h) for h in history],
                    "classes": classes, "priors": asdict(cfg.priors), "backbone": cfg.backbone, "width": cfg.width,
                    "in_channels": model.in_channels,
                    "config": asdict(cfg), "gflops": gflops, "train_seconds": time.monotonic() - began}
-        if averaged is not None:  # the weights being trained, and the average's own state, to resume
-            payload.update(trained_model=model.state_dict(), averaged=averaged.state_dict())
         _save(out / "last.pt", payload)
         if improved:
             _save(out / "best.pt", payload)
@@ -223,16 +212,6 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             break
     print(f"trained in {(time.monotonic() - began) / 60:.1f} min; best checkpoint {out / 'best.pt'}")
     return out / "best.pt"
-
-
-def _averaged(model: DRBoxNet, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
-    """The exponential moving average of ``model``'s weights and buffers (None for ``decay`` 0)."""
-    if decay == 0.0:
-        return None
-    if not 0.0 < decay < 1.0:
-        raise ValueError(f"the weight-average decay must lie in (0, 1), got {decay}")
-    return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
-                                               use_buffers=True)
 
 
 def load_checkpoint(path: str | Path) -> tuple[DRBoxNet, dict[str, Any]]:
