@@ -66,13 +66,13 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
     if max_output is not None and max_output < 0:
         raise ValueError(f"max_output must be >= 0, got {max_output}")
     limit = len(b) if max_output is None else max_output
-    looser = unsure_iou is not None and unsure_iou != iou_threshold
-    thresholds = (iou_threshold,) if vote_iou is None else (iou_threshold, vote_iou)
-    if looser:
-        thresholds += (unsure_iou,)
     order = np.argsort(-s, kind="stable")
     b, cls = b[order], cls[order]
     unsure = s[order] <= sure_score
+    looser = unsure_iou is not None and unsure_iou != iou_threshold and bool(unsure.any())  # not in the daemon
+    thresholds = (iou_threshold,) if vote_iou is None else (iou_threshold, vote_iou)
+    if looser:
+        thresholds += (unsure_iou,)
     alive = np.ones(len(b), dtype=bool)
     voting = vote_iou is not None
     index = np.arange(len(b))
