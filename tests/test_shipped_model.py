@@ -95,6 +95,15 @@ def test_eval_threshold_leaves_the_daemons_detections_and_poses_as_they_are(dete
                                    atol=1e-6)
         compared += n
     assert compared > 20
+    # a daemon cut lower keeps exactly the evaluation's boxes above its cut: each PR-curve point is a daemon's,
+    # though the looser NMS applies below the operating threshold
+    lower = Perception(rec.info.board, Detector(SHIPPED, score_threshold=0.3))
+    unsure = 0
+    for f in list(rec)[:5]:
+        cut, every = lower.process(f.color, f.depth, f.K), evaluation.process(f.color, f.depth, f.K)
+        np.testing.assert_array_equal(cut.detections.scores, every.detections.scores[every.detections.scores > 0.3])
+        unsure += int(np.count_nonzero(cut.detections.scores <= detector.sure_score))
+    assert unsure > 0
 
 
 def test_eval_lists_and_draws_the_largest_position_errors(tmp_path: Path) -> None:

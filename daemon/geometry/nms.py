@@ -69,7 +69,7 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
     order = np.argsort(-s, kind="stable")
     b, cls = b[order], cls[order]
     unsure = s[order] <= sure_score
-    looser = unsure_iou is not None and unsure_iou != iou_threshold and bool(unsure.any())  # not in the daemon
+    looser = unsure_iou is not None and unsure_iou != iou_threshold and bool(unsure.any())  # the daemon's are all sure
     thresholds = (iou_threshold,) if vote_iou is None else (iou_threshold, vote_iou)
     if looser:
         thresholds += (unsure_iou,)
