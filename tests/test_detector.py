@@ -178,6 +178,16 @@ def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> No
                        score_threshold=1.5)
 
 
+def test_export_refuses_thresholds_its_card_could_not_hold(tiny: dict[str, Path], tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A looser-below-the-threshold NMS stricter than the NMS is refused before anything is written."""
+    out = tmp_path / "models" / "bad"
+    assert cli(["export", "--checkpoint", str(tiny["best"]), "--out", str(out), "--nms-iou", "0.5",
+                "--nms-iou-unsure", "0.4"]) == 2
+    assert "--nms-iou-unsure: expected an IoU from nms_iou (0.5) to 1, got 0.4" in capsys.readouterr().err
+    assert not out.parent.exists()
+
+
 def test_the_unsure_nms_comes_from_the_card_and_is_never_stricter_than_the_nms(tiny: dict[str, Path]) -> None:
     card = load_card(card_path(tiny["fp32"]))
     assert card.nms_iou_unsure == 0.4  # export's default

@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from daemon.detect.model_card import threshold_problem
+
 UNSURE_NMS_IOU = 0.4
 """The NMS IoU below the operating threshold unless told (the shipped model's; docs/detector.md)."""
 
@@ -28,6 +30,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    unsure = max(args.nms_iou, UNSURE_NMS_IOU) if args.nms_iou_unsure is None else args.nms_iou_unsure
+    if problem := threshold_problem(args.score_threshold, args.nms_iou, unsure):
+        print(f"error: --{problem[0].replace('_', '-')}: {problem[1]}", file=sys.stderr)
+        return 2
     try:
         from tools.train.data import load_datasets
         from tools.train.export import calibration_inputs, export_onnx, quantize_int8, write_model
@@ -46,9 +52,7 @@ def main(args: argparse.Namespace) -> int:
     name = args.name or out.name
     fp32 = out.with_suffix(".onnx")
     export_onnx(model, fp32, size)
-    thresholds = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou,
-                  "nms_iou_unsure": max(args.nms_iou, UNSURE_NMS_IOU) if args.nms_iou_unsure is None
-                  else args.nms_iou_unsure}
+    thresholds = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou, "nms_iou_unsure": unsure}
     write_model(fp32, name=name, precision="fp32", meta=meta, **thresholds)
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:

@@ -83,16 +83,24 @@ def load_card(path: str | Path) -> ModelCard:
         raise ModelError(f"{path}: priors: {e}") from None
     if not card.classes:
         raise ModelError(f"{path}: classes: expected at least one class name")
-    if not 0.0 < card.score_threshold < 1.0:
-        raise ModelError(f"{path}: score_threshold: expected a score between 0 and 1, got {card.score_threshold}")
-    if not 0.0 < card.nms_iou <= 1.0:
-        raise ModelError(f"{path}: nms_iou: expected an IoU in (0, 1], got {card.nms_iou}")
-    if card.nms_iou_unsure is not None and not card.nms_iou <= card.nms_iou_unsure <= 1.0:
-        raise ModelError(f"{path}: nms_iou_unsure: expected an IoU from nms_iou ({card.nms_iou}) to 1, "
-                         f"got {card.nms_iou_unsure}")
+    if problem := threshold_problem(card.score_threshold, card.nms_iou, card.nms_iou_unsure):
+        raise ModelError(f"{path}: {problem[0]}: {problem[1]}")
     if card.input_channels not in INPUT_LAYOUTS:
         raise ModelError(f"{path}: input_channels: expected 3 (BGR) or 4 (BGR + height), got {card.input_channels}")
     return card
+
+
+def threshold_problem(score_threshold: float, nms_iou: float, nms_iou_unsure: float | None
+                      ) -> tuple[str, str] | None:
+    """The card key whose threshold is wrong and what is expected of it, or None: checked where a card is read
+    and before ``binpick export`` writes one."""
+    if not 0.0 < score_threshold < 1.0:
+        return "score_threshold", f"expected a score between 0 and 1, got {score_threshold}"
+    if not 0.0 < nms_iou <= 1.0:
+        return "nms_iou", f"expected an IoU in (0, 1], got {nms_iou}"
+    if nms_iou_unsure is not None and not nms_iou <= nms_iou_unsure <= 1.0:
+        return "nms_iou_unsure", f"expected an IoU from nms_iou ({nms_iou}) to 1, got {nms_iou_unsure}"
+    return None
 
 
 def write_card(card: ModelCard, path: str | Path) -> None:
