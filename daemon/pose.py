@@ -263,6 +263,8 @@ def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
     :func:`find_end`) before ``MIN_END_SAMPLES`` lower ones in a row. Stretches under higher objects or without
     depth do not stop it: the part goes on under them."""
     ahead = s_mm > 0
+    if not ahead.any():
+        return 0.0
     order = np.argsort(s_mm[ahead])
     s, dh = s_mm[ahead][order], dh_mm[ahead][order]
     below = (dh < -thickness_mm / 2).astype(np.int64)

@@ -19,6 +19,7 @@ from daemon.pose import (
     middles_in_roi,
     outlines_px,
     paper_pose,
+    reach,
 )
 from daemon.recording import Recording
 from tools.synth.generate import generate
@@ -200,6 +201,16 @@ def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> No
     s = np.arange(40.0, 80.0, 1.5)
     dh = np.where(s < 64.0, 0.0, -15.0)
     assert find_end(s, dh, 15.0, 62.0) == pytest.approx(0.5 * (s[s < 64].max() + s[s >= 64].min()))
+
+
+def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
+    """A box whose strip has depth behind its middle only (the rest off the image or under other boxes): the
+    part reaches nowhere ahead, and the pose goes on (this once raised mid-cycle)."""
+    s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))
+    behind = s < 0
+    assert reach(s[behind], dh[behind], 15.0) == 0.0
+    offset = middle_offset(s[behind], dh[behind], 15.0, 134.0, 130.0)
+    assert offset is None or abs(offset) < 70.0
 
 
 @pytest.mark.parametrize(("ends", "beyond", "length", "why"), [
