@@ -187,7 +187,7 @@ def test_visible_first_a_visible_pen_keeps_the_priors_a_hidden_pen_under_it_fits
     hidden pen fits better are ignored."""
     priors = make_priors(PriorConfig.shipped())
     visible = np.array(PEN)
-    hidden = visible + np.array([5.0 * np.sin(np.deg2rad(PEN[4])), 5.0 * np.cos(np.deg2rad(PEN[4])), 0.0, 0.0, 6.0])
+    hidden = visible + (5.0 * np.sin(np.deg2rad(PEN[4])), 5.0 * np.cos(np.deg2rad(PEN[4])), 0.0, 0.0, 6.0)
     q = ariou180_matrix(priors, [visible, hidden])
     fits_visible = q[:, 0] >= 0.5
     hidden_better = (q[:, 1] > q[:, 0]) & fits_visible
