@@ -181,30 +181,6 @@ def test_ignore_mask() -> None:
     assert int(np.flatnonzero(matched == 1)[0]) == int(ariou180_matrix(fork, [PEN])[:, 0].argmax())
 
 
-def test_visible_first_a_visible_pen_keeps_the_priors_a_hidden_pen_under_it_fits_better() -> None:
-    """A stack: a visible pen on a hidden one 5 px across and 6° turned. With ``visible_first`` every prior that
-    fits the visible pen learns it and only what fits the hidden pen alone is ignored; without, the priors the
-    hidden pen fits better are ignored."""
-    priors = make_priors(PriorConfig.shipped())
-    visible = np.array(PEN)
-    hidden = visible + (5.0 * np.sin(np.deg2rad(PEN[4])), 5.0 * np.cos(np.deg2rad(PEN[4])), 0.0, 0.0, 6.0)
-    q = ariou180_matrix(priors, [visible, hidden])
-    fits_visible = q[:, 0] >= 0.5
-    hidden_better = (q[:, 1] > q[:, 0]) & fits_visible
-    assert hidden_better.sum() > 5  # priors the hidden pen fits better exist
-    plain, _ = match_priors(priors, [visible, hidden], ignore=[False, True])
-    assert np.all(plain[hidden_better] == IGNORED)
-    matched, quality = match_priors(priors, [visible, hidden], ignore=[False, True], visible_first=True)
-    assert np.all(matched[fits_visible] == 0)
-    np.testing.assert_allclose(quality[fits_visible], q[fits_visible, 0], atol=1e-12)
-    only_hidden = ~fits_visible & (q[:, 1] >= 0.5)
-    assert only_hidden.any() and np.all(matched[only_hidden] == IGNORED)
-    assert set(np.unique(matched[~fits_visible & ~only_hidden])) <= {NEGATIVE, IGNORED, 0}
-    # without a difficult object the order changes nothing
-    alone = match_priors(priors, [visible, hidden])
-    np.testing.assert_array_equal(match_priors(priors, [visible, hidden], visible_first=True)[0], alone[0])
-
-
 def test_no_gt_and_gt_outside() -> None:
     priors = make_priors(PriorConfig.fork())
     for gt in (np.zeros((0, 5)), [(-500.0, -500.0, 78.0, 18.0, 0.0)]):

@@ -30,9 +30,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"train objects at least this visible as positives, ignore the rest ({MIN_VISIBLE})")
     parser.add_argument("--background-below", type=float, default=0.0,
                         help="train objects less visible than this as background (default 0: ignore them all)")
-    parser.add_argument("--visible-first", action="store_true",
-                        help="match priors to the positives before the ignored objects (a stack's priors learn the "
-                             "part on top)")
     parser.add_argument("--height-channel", action="store_true",
                         help="also feed the ROI's height above the board (from depth; recordings only)")
     parser.add_argument("--quality-focal", action="store_true",
@@ -55,7 +52,6 @@ def main(args: argparse.Namespace) -> int:
                       priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
-                      visible_first=args.visible_first,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,
                       command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:

@@ -125,7 +125,7 @@ def make_priors(cfg: PriorConfig) -> np.ndarray:
 
 
 def match_priors(priors: np.ndarray, gt: ArrayLike, *, threshold: float = 0.5,
-                 ignore: ArrayLike | None = None, visible_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                 ignore: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """DRBox-v2 matching of priors to ground truth: ``(matched_gt_index (P,) int64, match_quality (P,))``.
 
     Rule (ArIoU180 throughout): first every GT takes its best prior, even below ``threshold`` — greedily by
@@ -136,10 +136,7 @@ def match_priors(priors: np.ndarray, gt: ArrayLike, *, threshold: float = 0.5,
 
     ``ignore`` (G,) bool marks difficult GTs: the priors that would be positive for them (including their own
     best prior, which never displaces a normal GT's) get :data:`IGNORED`, the rest :data:`NEGATIVE` (-1).
-    With ``visible_first`` the normal GTs are matched first, as if the difficult ones were not there, so a prior
-    that fits a visible part learns it even where a hidden part under it fits better (over a stack the boxes
-    otherwise drift toward the hidden part); only the priors no normal GT claims may be ignored for a difficult
-    one. ``match_quality`` is the ArIoU180 with the assigned GT for positive and ignored priors and the best
+    ``match_quality`` is the ArIoU180 with the assigned GT for positive and ignored priors and the best
     ArIoU180 with any GT for negatives (0 without GTs).
 
     ``priors`` must be in :func:`make_priors` layout — groups of A consecutive priors sharing centre and size
@@ -151,45 +148,27 @@ def match_priors(priors: np.ndarray, gt: ArrayLike, *, threshold: float = 0.5,
     ignored = np.zeros(len(g), bool) if ignore is None else np.asarray(ignore, dtype=bool).reshape(-1)
     if ignored.shape != (len(g),):
         raise ValueError(f"ignore must have one flag per ground-truth box ({len(g)}), got {ignored.shape}")
+    matched = np.full(len(priors), NEGATIVE, dtype=np.int64)
+    quality = np.zeros(len(priors))
     if not len(g):
-        return np.full(len(priors), NEGATIVE, dtype=np.int64), np.zeros(len(priors))
+        return matched, quality
     iou = turned_iou(locations[None, :, :4], g[:, None])  # (G, L): independent of the prior's angle
     cos = np.abs(np.cos(np.deg2rad(angles[None, :] - g[:, 4:5])))  # (G, A)
-    later = ignored & visible_first
-    matched, quality = _best_gt(iou, cos, np.flatnonzero(~later), len(priors))
-    matched[quality < threshold] = NEGATIVE
-    forced, forced_quality = _forced_priors(iou, cos, ignored)
-    has = (forced >= 0) & ~later
-    matched[forced[has]] = np.flatnonzero(has)
-    quality[forced[has]] = forced_quality[has]
-    if later.any():  # what no normal GT claims, a difficult GT may
-        _, hidden_quality = _best_gt(iou, cos, np.flatnonzero(later), len(priors))
-        negative = matched == NEGATIVE
-        hidden = negative & (hidden_quality >= threshold)
-        theirs = forced[(forced >= 0) & later]
-        hidden[theirs] |= negative[theirs]
-        quality[negative] = np.maximum(quality[negative], hidden_quality[negative])
-        quality[hidden] = hidden_quality[hidden]
-        matched[hidden] = IGNORED
-    elif ignored.any():
-        matched[np.isin(matched, np.flatnonzero(ignored))] = IGNORED
-    return matched, quality
-
-
-def _best_gt(iou: np.ndarray, cos: np.ndarray, gts: np.ndarray, n_priors: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each prior's best GT among ``gts`` and its ArIoU180 ``((P,), (P,))``, -1 / 0 where none overlaps (ties
-    to the lower GT index)."""
-    n_angles = cos.shape[1]
-    matched = np.full(n_priors, NEGATIVE, dtype=np.int64)
-    quality = np.zeros(n_priors)
-    angle_index = np.arange(n_angles)
-    for k in gts:  # each GT touches only the locations it overlaps
+    angle_index = np.arange(len(angles))
+    for k in range(len(g)):  # each GT touches only the locations it overlaps
         rows = np.flatnonzero(iou[k])
-        idx = (rows[:, None] * n_angles + angle_index).ravel()
+        idx = (rows[:, None] * len(angles) + angle_index).ravel()
         q = (iou[k, rows, None] * cos[k]).ravel()
         better = q > quality[idx]
         quality[idx[better]] = q[better]
         matched[idx[better]] = k
+    matched[quality < threshold] = NEGATIVE
+    forced, forced_quality = _forced_priors(iou, cos, ignored)
+    has = forced >= 0
+    matched[forced[has]] = np.flatnonzero(has)
+    quality[forced[has]] = forced_quality[has]
+    if ignored.any():
+        matched[np.isin(matched, np.flatnonzero(ignored))] = IGNORED
     return matched, quality
 
 

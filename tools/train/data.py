@@ -207,14 +207,13 @@ AP and a worse pose on the test set (mean 4.18 vs 3.75 mm), so the shipped model
 
 
 def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, ignore: np.ndarray,
-            variances: Sequence[float], visible_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Per-prior labels (class id, 0 background, −1 ignore) and encoded box offsets for one image
-    (``visible_first``: see :func:`match_priors`)."""
+            variances: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-prior labels (class id, 0 background, −1 ignore) and encoded box offsets for one image."""
     labels = np.zeros(len(priors), np.int64)
     loc = np.zeros((len(priors), 5), np.float32)
     if len(boxes) == 0:
         return labels, loc
-    matched, _ = match_priors(priors, boxes, ignore=ignore, visible_first=visible_first)
+    matched, _ = match_priors(priors, boxes, ignore=ignore)
     pos = matched >= 0
     labels[pos] = classes[matched[pos]]
     labels[matched == -2] = -1
@@ -233,13 +232,11 @@ def to_tensor_layout(images: Sequence[np.ndarray], heights: Sequence[np.ndarray]
 
 def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[float], batch_size: int,
             rng: np.random.Generator, *, train: bool = True, prefetch: int = 3, min_visible: float = MIN_VISIBLE,
-            background_below: float = 0.0, visible_first: bool = False
-            ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+            background_below: float = 0.0) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(images, labels, loc targets) batches, prepared in a background thread while the network trains.
 
     Objects less visible than ``min_visible`` are ignored (neither positive nor background), those less visible
-    than ``background_below`` (< ``min_visible``) are left out of the labels, so their priors learn background;
-    ``visible_first`` matches the positives before the ignored objects (:func:`match_priors`).
+    than ``background_below`` (< ``min_visible``) are left out of the labels, so their priors learn background.
     """
     order = rng.permutation(len(samples)) if train else np.arange(len(samples))
     chunks = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
@@ -255,7 +252,7 @@ def batches(samples: list[RoiSample], priors: np.ndarray, variances: Sequence[fl
                 img, height, boxes = augment(r, s) if train else (s.image, s.height, s.boxes)
                 labelled = s.visible >= background_below
                 lab, loc = targets(priors, boxes[labelled], s.classes[labelled], s.visible[labelled] < min_visible,
-                                   variances, visible_first)
+                                   variances)
                 imgs.append(img)
                 heights.append(height)
                 labs.append(lab)

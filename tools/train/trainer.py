@@ -50,8 +50,6 @@ class TrainConfig:
     """Objects less visible than this are ignored in training (neither positive nor background)."""
     background_below: float = 0.0
     """Objects less visible than this are trained as background: a part almost wholly under others is no pick."""
-    visible_first: bool = False
-    """Match the priors to the positives before the ignored objects, so a stack's priors learn the part on top."""
     height_channel: bool = False
     """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     quality_focal: bool = False
@@ -93,7 +91,7 @@ def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
                   score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE, background_below: float = 0.0,
-                  visible_first: bool = False, quality_focal: bool = False) -> tuple[float, float, float, float]:
+                  quality_focal: bool = False) -> tuple[float, float, float, float]:
     """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
     model.eval()
     frames: list[EvalFrame] = []
@@ -101,8 +99,7 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
     n = 0
     with torch.no_grad():
         for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
-                                          train=False, min_visible=min_visible, background_below=background_below,
-                                          visible_first=visible_first):
+                                          train=False, min_visible=min_visible, background_below=background_below):
             loc_p, conf_p = model(torch.from_numpy(imgs))
             c, loc_l = losses(loc_p, conf_p, locs, labels, priors, quality_focal)
             conf_sum += float(c) * len(imgs)
@@ -178,7 +175,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
         sums = np.zeros(2)
         seen = 0
         bar = tqdm(batches(train_set, priors, VARIANCES, cfg.batch_size, rng, min_visible=cfg.min_visible,
-                           background_below=cfg.background_below, visible_first=cfg.visible_first),
+                           background_below=cfg.background_below),
                    total=steps_per_epoch,
                    desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
         for imgs, labels, locs in bar:
@@ -193,8 +190,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
         vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
-                                           background_below=cfg.background_below, visible_first=cfg.visible_first,
-                                           quality_focal=cfg.quality_focal)
+                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal)
         stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
         history.append(stats)
         print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
