@@ -47,6 +47,9 @@ END_GAP_MM = 1.0
 """A part ends at most this far past its last depth sample (about half the samples' spacing): a wider stretch
 without depth there is the stereo camera's shadow past the end, not the part (second validation set: position
 2.56 → 2.32 mm; the middle of the gap, before: 0.5 → 2.33, 2 → 2.36, no gap at all 2.36)."""
+SHADOW_MM = 8.0
+"""No depth for at least this long right past a part's last samples, and depth again beyond: the camera's shadow
+past its end. The part ends there even with too few lower samples in the search window to show the step."""
 COVER_CHECK_MM = 8.0
 """An end is covered when samples higher than the part lie beyond this far inside it."""
 PART_LENGTH_MM = 130.0
@@ -236,9 +239,10 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
 
     Samples within half a thickness of the top are on the part, those lower are past its end. The end is the
     split that leaves the most samples on the right side of it (at least 85 %, at least three on each side),
-    halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part. An
-    end covered by a higher object (:func:`end_covered`) is not seen. The split is met in board millimetres,
-    so a part's end face, seen obliquely, lies at the end and not beyond it.
+    halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part.
+    Fewer than three samples past the split will do where the next sample (searched beyond the window too) is at
+    least ``SHADOW_MM`` away: a shadow. An end covered by a higher object (:func:`end_covered`) is not seen. The
+    split is met in board millimetres, so a part's end face, seen obliquely, lies at the end and not beyond it.
     """
     half = thickness_mm / 2
     near = np.abs(s_mm - expected_mm) < END_SEARCH_MM
@@ -253,9 +257,13 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     right = np.cumsum(1 - 2 * below - above) + np.count_nonzero(below)
     j = int(np.argmax(right))
     k = j + 1
-    if k < MIN_END_SAMPLES or len(s) - k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
+    if k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
         return None
-    return float(min(0.5 * (s[k - 1] + s[k]), s[k - 1] + END_GAP_MM))
+    beyond = s_mm[s_mm > s[k - 1]]
+    if len(s) - k < MIN_END_SAMPLES and (len(beyond) == 0 or beyond.min() - s[k - 1] < SHADOW_MM):
+        return None  # too few samples past the split, and no shadow either (the strip may just end there)
+    after = float(beyond.min())
+    return float(min(0.5 * (s[k - 1] + after), s[k - 1] + END_GAP_MM))
 
 
 def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
@@ -295,8 +303,8 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     length = part_length_mm or box_length_mm
     ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # only the samples near either end matter
     s, dh = s_mm[ends], dh_mm[ends]
-    plus = find_end(s, dh, thickness_mm, box_length_mm / 2)
-    minus = find_end(-s, dh, thickness_mm, box_length_mm / 2)
+    plus = find_end(s_mm, dh_mm, thickness_mm, box_length_mm / 2)
+    minus = find_end(-s_mm, dh_mm, thickness_mm, box_length_mm / 2)
     if plus is not None and minus is not None:
         return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
     if plus is not None:

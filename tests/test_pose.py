@@ -213,6 +213,17 @@ def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
     assert offset is None or abs(offset) < 70.0
 
 
+def test_an_end_whose_shadow_outlasts_the_search_window_is_still_seen() -> None:
+    """The part's depth stops at 75 mm and comes back, lower, only at 92 mm — past the 48–88 mm window around the
+    box's end at 68 mm: the end is at the last sample on the part. Where the strip simply stops after the part's
+    last sample, nothing says the part ends there."""
+    s = np.r_[np.arange(50.0, 75.1, 1.0), np.arange(92.0, 98.0, 1.0)]
+    dh = np.where(s < 80.0, 0.0, -40.0)
+    end = find_end(s, dh, 15.0, 68.0)
+    assert end is not None and 75.0 < end <= 75.0 + 1.0
+    assert find_end(s[s < 80.0], dh[s < 80.0], 15.0, 68.0) is None
+
+
 @pytest.mark.parametrize(("ends", "beyond", "length", "why"), [
     ((-63.0, 71.0), (-15.0, 0.0), 134.0, "one end against a part of the same height"),
     ((-63.0, 71.0), (0.0, 0.0), 134.0, "the depth runs on at the part's height past both ends"),
