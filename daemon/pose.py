@@ -301,7 +301,7 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
     length = part_length_mm or box_length_mm
-    ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # only the samples near either end matter
+    ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # the samples near either end, for the cover checks
     s, dh = s_mm[ends], dh_mm[ends]
     plus = find_end(s_mm, dh_mm, thickness_mm, box_length_mm / 2)
     minus = find_end(-s_mm, dh_mm, thickness_mm, box_length_mm / 2)

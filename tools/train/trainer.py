@@ -88,7 +88,7 @@ def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: 
     """(confidence, location) loss of one batch, with each positive's box quality as its target if asked."""
     loc_t, lab = torch.from_numpy(locs), torch.from_numpy(labels)
     quality = box_quality(loc_p, loc_t, lab, priors, VARIANCES) if quality_focal else None
-    sizes = torch.from_numpy(priors[:, 2:4]).to(loc_p.dtype) if kld_weight > 0 else None
+    sizes = torch.tensor(priors[:, 2:4], dtype=loc_p.dtype) if kld_weight > 0 else None  # a copy: priors are read-only
     return multibox_loss(loc_p, conf_p, loc_t, lab, quality=quality, kld_weight=kld_weight, prior_sizes=sizes,
                          variances=VARIANCES)
 
