@@ -11,7 +11,7 @@ from daemon.geometry.iou import ariou180
 
 torch = pytest.importorskip("torch", reason="the train extra (PyTorch) is not installed")
 
-from tools.train.loss import box_quality, gaussian_kld_loss, multibox_loss  # noqa: E402
+from tools.train.loss import box_quality, multibox_loss  # noqa: E402
 
 PRIORS = np.array([[50, 50, 76, 18, 0], [60, 52, 76, 18, 20], [150, 150, 76, 18, 40], [220, 80, 106, 25, 60]],
                   float)
@@ -62,57 +62,3 @@ def test_a_positive_scored_at_its_quality_costs_nothing_and_others_are_pulled_to
         opt.step()
     score = torch.softmax(logits.detach(), dim=-1)[0, :2, 1]
     np.testing.assert_allclose(score.numpy(), quality.numpy(), atol=0.02)
-
-
-def _gaussian(rbox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centre and covariance of an rbox's outline in pixels (angle counter-clockwise on screen, y down)."""
-    a = np.deg2rad(rbox[4])
-    u, w = np.array([np.cos(a), -np.sin(a)]), np.array([np.sin(a), np.cos(a)])
-    return rbox[:2], (rbox[2] / 2) ** 2 * np.outer(u, u) + (rbox[3] / 2) ** 2 * np.outer(w, w)
-
-
-def test_the_kld_loss_is_the_divergence_of_the_decoded_boxes_gaussians() -> None:
-    """Against KL(N_t ‖ N_p) of the boxes decoded in pixels (numpy linear algebra, not the loss's frame): the
-    same value for boxes off in every way, 0 for an exact box, and more for a pixel across a pen than along it."""
-    rng = np.random.default_rng(3)
-    priors = np.repeat(PRIORS, 8, axis=0)
-    target = encode(priors + rng.normal(0.0, [3, 3, 6, 2, 12], priors.shape), priors)
-    pred = target + rng.normal(0.0, 1.0, target.shape)
-    got = gaussian_kld_loss(torch.from_numpy(pred), torch.from_numpy(target), torch.from_numpy(priors[:, 2:4]),
-                            VARIANCES).numpy()
-    for k in range(len(priors)):
-        (mp, sp), (mt, st) = _gaussian(decode(pred[k], priors[k])), _gaussian(decode(target[k], priors[k]))
-        inv = np.linalg.inv(sp)
-        log_det = np.log(np.linalg.det(sp) / np.linalg.det(st))
-        kl = 0.5 * (np.trace(inv @ st) + (mp - mt) @ inv @ (mp - mt) - 2 + log_det)
-        assert got[k] == pytest.approx(1 - 1 / (1 + np.log1p(np.sqrt(kl))), rel=1e-6, abs=1e-9)
-    exact = encode(np.broadcast_to(PEN, (len(PRIORS), 5)), PRIORS)
-    sizes = torch.from_numpy(PRIORS[:, 2:4])
-    assert gaussian_kld_loss(torch.from_numpy(exact), torch.from_numpy(exact), sizes, VARIANCES).max() < 2e-3
-    c, s = np.cos(np.deg2rad(PEN[4])), np.sin(np.deg2rad(PEN[4]))  # one pixel along / across the pen
-    along, across = (encode(np.broadcast_to(PEN + np.array(d), (len(PRIORS), 5)), PRIORS)
-                     for d in ([c, -s, 0, 0, 0], [s, c, 0, 0, 0]))
-    off_along = gaussian_kld_loss(torch.from_numpy(along), torch.from_numpy(exact), sizes, VARIANCES)
-    off_across = gaussian_kld_loss(torch.from_numpy(across), torch.from_numpy(exact), sizes, VARIANCES)
-    assert torch.all(off_across > 2 * off_along)
-
-
-def test_the_kld_term_pulls_a_box_onto_its_part() -> None:
-    """With only the KLD term's gradient, a box 2 px off across, 3 px too long and 5° turned comes back onto the
-    pen; without prior sizes the loss refuses to guess."""
-    loc_t, labels = _targets()
-    conf = torch.zeros(1, len(PRIORS), 2)
-    sizes = torch.from_numpy(PRIORS[:, 2:4]).float()
-    start = encode(np.broadcast_to(PEN + np.array([0.2, 2.0, 3.0, 0.0, 5.0]), (len(PRIORS), 5)), PRIORS)
-    loc = torch.from_numpy(start[None].astype(np.float32)).requires_grad_(True)
-    opt = torch.optim.Adam([loc], lr=0.02)
-    for _ in range(300):
-        opt.zero_grad()
-        kld_only = multibox_loss(loc, conf, loc_t, labels, kld_weight=1.0, prior_sizes=sizes)[1] - \
-            multibox_loss(loc, conf, loc_t, labels)[1]
-        kld_only.backward()
-        opt.step()
-    box = decode(loc[0, 0].detach().numpy(), PRIORS[0])
-    assert float(ariou180(box, PEN)) > 0.97
-    with pytest.raises(ValueError, match="sizes"):
-        multibox_loss(loc, conf, loc_t, labels, kld_weight=1.0)

@@ -34,8 +34,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="also feed the ROI's height above the board (from depth; recordings only)")
     parser.add_argument("--quality-focal", action="store_true",
                         help="train each positive's score towards its box's ArIoU with the truth (quality focal loss)")
-    parser.add_argument("--kld-weight", type=float, default=0.0,
-                        help="add this many times the Gaussian KLD loss of each box to the location loss (default 0)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
 
 
@@ -50,15 +48,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: --background-below must lie in 0 .. --min-visible ({args.min_visible}), got "
               f"{args.background_below}", file=sys.stderr)
         return 2
-    if args.kld_weight < 0:
-        print(f"error: --kld-weight must be 0 or more, got {args.kld_weight}", file=sys.stderr)
-        return 2
     cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
                       priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,
-                      kld_weight=args.kld_weight,
                       command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:
         train(cfg, resume=args.resume)

@@ -54,8 +54,6 @@ class TrainConfig:
     """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     quality_focal: bool = False
     """Train each positive's score towards its predicted box's ArIoU with the truth, not 1 (quality focal loss)."""
-    kld_weight: float = 0.0
-    """Add this many times the Gaussian KLD loss of each positive's box to the smooth-L1 location loss."""
     command: str = ""
 
 
@@ -84,18 +82,16 @@ def split(samples: list[RoiSample], fraction: float, rng: np.random.Generator) -
 
 
 def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: np.ndarray, priors: np.ndarray,
-           quality_focal: bool, kld_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+           quality_focal: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """(confidence, location) loss of one batch, with each positive's box quality as its target if asked."""
     loc_t, lab = torch.from_numpy(locs), torch.from_numpy(labels)
     quality = box_quality(loc_p, loc_t, lab, priors, VARIANCES) if quality_focal else None
-    sizes = torch.tensor(priors[:, 2:4], dtype=loc_p.dtype) if kld_weight > 0 else None  # a copy: priors are read-only
-    return multibox_loss(loc_p, conf_p, loc_t, lab, quality=quality, kld_weight=kld_weight, prior_sizes=sizes,
-                         variances=VARIANCES)
+    return multibox_loss(loc_p, conf_p, loc_t, lab, quality=quality)
 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
                   score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE, background_below: float = 0.0,
-                  quality_focal: bool = False, kld_weight: float = 0.0) -> tuple[float, float, float, float]:
+                  quality_focal: bool = False) -> tuple[float, float, float, float]:
     """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
     model.eval()
     frames: list[EvalFrame] = []
@@ -105,7 +101,7 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
         for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
                                           train=False, min_visible=min_visible, background_below=background_below):
             loc_p, conf_p = model(torch.from_numpy(imgs))
-            c, loc_l = losses(loc_p, conf_p, locs, labels, priors, quality_focal, kld_weight)
+            c, loc_l = losses(loc_p, conf_p, locs, labels, priors, quality_focal)
             conf_sum += float(c) * len(imgs)
             loc_sum += float(loc_l) * len(imgs)
             for k in range(len(imgs)):
@@ -184,7 +180,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
                    desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
         for imgs, labels, locs in bar:
             loc_p, conf_p = model(torch.from_numpy(imgs))
-            conf_l, loc_l = losses(loc_p, conf_p, locs, labels, priors, cfg.quality_focal, cfg.kld_weight)
+            conf_l, loc_l = losses(loc_p, conf_p, locs, labels, priors, cfg.quality_focal)
             loss = conf_l + loc_l
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -194,8 +190,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
         vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
-                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal,
-                                           kld_weight=cfg.kld_weight)
+                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal)
         stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
         history.append(stats)
         print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
