@@ -259,10 +259,13 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     k = j + 1
     if k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
         return None
-    beyond = s_mm[s_mm > s[k - 1]]
-    if len(s) - k < MIN_END_SAMPLES and (len(beyond) == 0 or beyond.min() - s[k - 1] < SHADOW_MM):
-        return None  # too few samples past the split, and no shadow either (the strip may just end there)
-    after = float(beyond.min())
+    if len(s) - k >= MIN_END_SAMPLES:
+        after = float(s[k])
+    else:  # too few samples past the split: an end only where a shadow follows (the strip may just stop there)
+        beyond = s_mm[s_mm > s[k - 1]]
+        if len(beyond) == 0 or beyond.min() - s[k - 1] < SHADOW_MM:
+            return None
+        after = float(beyond.min())
     return float(min(0.5 * (s[k - 1] + after), s[k - 1] + END_GAP_MM))
 
 
