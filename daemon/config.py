@@ -214,9 +214,10 @@ def load_config(path: str | Path) -> Config:
     for key in ("part_thickness_mm", "part_length_mm"):
         if (value := getattr(config.pose, key)) < 0:
             raise ConfigError(path, f"pose.{key}", f"expected a number >= 0, got {value}")
-    for key, top in (("score_threshold", "< 1"), ("nms_iou", "<= 1"), ("nms_iou_unsure", "<= 1")):
+    for key, one_allowed in (("score_threshold", False), ("nms_iou", True), ("nms_iou_unsure", True)):
         value = getattr(config.detector, key)
-        if value < 0.0 or value > 1.0 or (value == 1.0 and top == "< 1"):
+        if value < 0.0 or value > 1.0 or (value == 1.0 and not one_allowed):
+            top = "<= 1" if one_allowed else "< 1"
             raise ConfigError(path, f"detector.{key}", f"expected 0 (the card's) or a number > 0 and {top}, "
                                                        f"got {value}")
     return config
