@@ -34,6 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="also feed the ROI's height above the board (from depth; recordings only)")
     parser.add_argument("--quality-focal", action="store_true",
                         help="train each positive's score towards its box's ArIoU with the truth (quality focal loss)")
+    parser.add_argument("--bf16", action="store_true",
+                        help="run the network's forward pass in bfloat16 (faster on CPUs with AVX-512 BF16 or AMX)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
 
 
@@ -53,7 +55,7 @@ def main(args: argparse.Namespace) -> int:
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,
-                      command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
+                      bf16=args.bf16, command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
     try:
         train(cfg, resume=args.resume)
     except ValueError as e:

@@ -7,11 +7,13 @@ maps x → S − 1 − x and turns a CCW-on-screen angle a into −a; a quarter 
 
 from __future__ import annotations
 
+import functools
 import queue
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -160,44 +162,74 @@ def scale_shift(image: np.ndarray, boxes: np.ndarray, scale: float, shift: tuple
     return img, out
 
 
+NOISE_BANK_PX = 640
+"""Side of the fixed bank of Gaussian noise that each image's noise is cut from at a random place: drawing
+fresh noise for every pixel took more time than the rest of the augmentation put together."""
+
+
+@functools.cache
+def _noise_bank() -> np.ndarray:
+    """Standard-normal noise (NOISE_BANK_PX, 3·NOISE_BANK_PX) float32, the same in every run."""
+    return np.random.default_rng(0).standard_normal((NOISE_BANK_PX, 3 * NOISE_BANK_PX), dtype=np.float32)
+
+
+def unit_noise(rng: np.random.Generator, height: int, width: int, channels: int) -> np.ndarray:
+    """Standard-normal noise (height, width[, channels]) cut from the bank at a random place (a view)."""
+    bank = _noise_bank()
+    y = int(rng.integers(bank.shape[0] - height + 1))
+    x = int(rng.integers(bank.shape[1] // channels - width + 1))
+    cut = bank[y:y + height, channels * x:channels * (x + width)]
+    return cut if channels == 1 else cut.reshape(height, width, channels)
+
+
 def photometric(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     """Colour, brightness, contrast, hue, blur and noise changes, as between cameras, lights and cells."""
-    img = image.astype(np.float32)
-    img = img * rng.uniform(0.85, 1.15, 3).astype(np.float32)  # white balance
-    mean = img.mean()
-    img = (img - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.7, 1.3)
+    white_balance = rng.uniform(0.85, 1.15, 3)
+    contrast, brightness = rng.uniform(0.7, 1.3), rng.uniform(0.7, 1.3)
+    mean = float(np.dot(white_balance, cv2.mean(image)[:3])) / 3.0
+    # (v·wb − mean)·contrast + mean·brightness per channel, as one lookup table
+    lut = np.arange(256.0)[:, None] * (white_balance * contrast) + mean * (brightness - contrast)
+    img = cv2.LUT(np.ascontiguousarray(image), np.clip(np.rint(lut), 0, 255).astype(np.uint8).reshape(256, 1, 3))
     if rng.random() < 0.3:
-        hsv = cv2.cvtColor(np.clip(img, 0, 255).astype(np.uint8), cv2.COLOR_BGR2HSV)
+        hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
         hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + rng.integers(-12, 13)) % 180).astype(np.uint8)
-        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR).astype(np.float32)
+        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
     if rng.random() < 0.3:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
-    img += rng.normal(0, rng.uniform(0, 6), img.shape).astype(np.float32)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    sigma = rng.uniform(0, 6)
+    return cv2.addWeighted(img, 1.0, unit_noise(rng, *img.shape), sigma, 0.0, dtype=cv2.CV_8U)
 
 
 def height_noise(rng: np.random.Generator, height: np.ndarray) -> np.ndarray:
     """Depth changes between cameras and cells: spatial smoothing (a real D455 shows a pen as a 10–14 mm bump,
     sharper in generated depth), an offset of the board plane and noise; invalid pixels (0) stay invalid."""
     valid = height != 0
-    h = height
+    h = np.ascontiguousarray(height, dtype=np.float32)
     if rng.random() < 0.7:
         h = cv2.GaussianBlur(h, (0, 0), rng.uniform(0.5, 2.5))
-    h = h + np.float32(rng.normal(0.0, 2.0)) + rng.normal(0.0, rng.uniform(0.0, 1.5), h.shape).astype(np.float32)
-    return np.where(valid, h, np.float32(0.0))
+    offset, sigma = rng.normal(0.0, 2.0), rng.uniform(0.0, 1.5)
+    h = cv2.addWeighted(h, 1.0, unit_noise(rng, *h.shape, 1), sigma, offset)
+    h[~valid] = 0.0
+    return h
 
 
 def augment(rng: np.random.Generator, sample: RoiSample) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """A randomly transformed copy of the sample's image, height map (None without) and boxes."""
-    boxes = sample.boxes
-    img = sample.image if sample.height is None else np.dstack([sample.image.astype(np.float32), sample.height])
-    img, boxes = rotate_quarter(img, boxes, int(rng.integers(4)))
+    img, height, boxes = sample.image, sample.height, sample.boxes
+
+    def both(transform: Callable[..., tuple[np.ndarray, np.ndarray]], *args: Any) -> None:
+        nonlocal img, height, boxes
+        if height is not None:
+            height = transform(height, boxes, *args)[0]
+        img, boxes = transform(img, boxes, *args)
+
+    both(rotate_quarter, int(rng.integers(4)))
     if rng.random() < 0.5:
-        img, boxes = flip_horizontal(img, boxes)
+        both(flip_horizontal)
     if rng.random() < 0.5:
-        img, boxes = scale_shift(img, boxes, rng.uniform(0.9, 1.12), tuple(rng.uniform(-8, 8, 2)))
-    height = None if sample.height is None else height_noise(rng, np.ascontiguousarray(img[..., 3]))
-    return photometric(rng, np.ascontiguousarray(img[..., :3])), height, boxes
+        both(scale_shift, rng.uniform(0.9, 1.12), tuple(rng.uniform(-8, 8, 2)))
+    height = None if height is None else height_noise(rng, height)
+    return photometric(rng, img), height, boxes
 
 
 MIN_VISIBLE = 0.5

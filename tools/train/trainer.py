@@ -54,6 +54,9 @@ class TrainConfig:
     """Give the network the ROI's height above the board (from depth) as a fourth input channel."""
     quality_focal: bool = False
     """Train each positive's score towards its predicted box's ArIoU with the truth, not 1 (quality focal loss)."""
+    bf16: bool = False
+    """Run the network's forward pass in bfloat16 (CPU autocast): faster steps on CPUs with AVX-512 BF16 or AMX;
+    the weights, the losses and the exported model stay float32."""
     command: str = ""
 
 
@@ -81,6 +84,15 @@ def split(samples: list[RoiSample], fraction: float, rng: np.random.Generator) -
     return [samples[i] for i in order[n_val:]], [samples[i] for i in order[:n_val]]
 
 
+def forward(model: DRBoxNet, imgs: np.ndarray, bf16: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network's float32 outputs for a batch, fed channels-last (the layout oneDNN's CPU convolutions run
+    fastest on), in bfloat16 if asked."""
+    x = torch.from_numpy(imgs).contiguous(memory_format=torch.channels_last)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        loc, conf = model(x)
+    return loc.float(), conf.float()
+
+
 def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: np.ndarray, priors: np.ndarray,
            quality_focal: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """(confidence, location) loss of one batch, with each positive's box quality as its target if asked."""
@@ -91,7 +103,7 @@ def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
                   score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE, background_below: float = 0.0,
-                  quality_focal: bool = False) -> tuple[float, float, float, float]:
+                  quality_focal: bool = False, bf16: bool = False) -> tuple[float, float, float, float]:
     """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
     model.eval()
     frames: list[EvalFrame] = []
@@ -100,7 +112,7 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
     with torch.no_grad():
         for imgs, labels, locs in batches(samples, priors, VARIANCES, batch_size, np.random.default_rng(0),
                                           train=False, min_visible=min_visible, background_below=background_below):
-            loc_p, conf_p = model(torch.from_numpy(imgs))
+            loc_p, conf_p = forward(model, imgs, bf16)
             c, loc_l = losses(loc_p, conf_p, locs, labels, priors, quality_focal)
             conf_sum += float(c) * len(imgs)
             loc_sum += float(loc_l) * len(imgs)
@@ -150,6 +162,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     priors = make_priors(cfg.priors)
     per_level = [len(level) * len(cfg.priors.angles()) for level in cfg.priors.sizes]
     model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width, 4 if cfg.height_channel else 3)
+    model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = (len(train_set) + cfg.batch_size - 1) // cfg.batch_size
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
@@ -179,7 +192,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
                    total=steps_per_epoch,
                    desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", disable=None)
         for imgs, labels, locs in bar:
-            loc_p, conf_p = model(torch.from_numpy(imgs))
+            loc_p, conf_p = forward(model, imgs, cfg.bf16)
             conf_l, loc_l = losses(loc_p, conf_p, locs, labels, priors, cfg.quality_focal)
             loss = conf_l + loc_l
             opt.zero_grad(set_to_none=True)
@@ -190,7 +203,8 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
         vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
-                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal)
+                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal,
+                                           bf16=cfg.bf16)
         stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
         history.append(stats)
         print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
