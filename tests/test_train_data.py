@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 
 from daemon.geometry.rbox import rbox_to_corners
-from tools.train.data import RoiSample, augment, batches, flip_horizontal, rotate_quarter, to_tensor_layout
+from tools.train.data import (
+    RoiSample,
+    augment,
+    batches,
+    flip_horizontal,
+    height_noise,
+    rotate_quarter,
+    to_tensor_layout,
+    unit_noise,
+)
 
 S = 300
 PEN = np.array([[110.0, 140.0, 80.0, 18.0, 27.0], [200.0, 90.0, 74.0, 17.0, 118.0]])
@@ -64,6 +73,25 @@ def test_augment_without_a_height_map_gives_none() -> None:
     s.height = None
     img, height, _ = augment(np.random.default_rng(0), s)
     assert height is None and to_tensor_layout([img]).shape == (1, 3, S, S)
+
+
+def test_noise_is_standard_normal_reproducible_and_new_for_each_image() -> None:
+    a = unit_noise(np.random.default_rng(3), S, S, 3)
+    assert a.shape == (S, S, 3) and a.dtype == np.float32
+    assert abs(float(a.mean())) < 0.02 and abs(float(a.std()) - 1.0) < 0.02
+    np.testing.assert_array_equal(a, unit_noise(np.random.default_rng(3), S, S, 3))  # a run can be repeated
+    rng = np.random.default_rng(4)
+    b, c = unit_noise(rng, S, S, 1), unit_noise(rng, S, S, 1)
+    assert b.shape == (S, S) and abs(float(np.corrcoef(b.ravel(), c.ravel())[0, 1])) < 0.05
+
+
+def test_height_noise_leaves_invalid_depth_invalid() -> None:
+    height = np.full((S, S), 40.0, np.float32)
+    height[100:150, 80:200] = 0.0  # no depth there (the stereo camera's shadow)
+    for seed in range(5):
+        out = height_noise(np.random.default_rng(seed), height)
+        assert np.all(out[100:150, 80:200] == 0.0)
+        assert np.all(out[:90] != 0.0) and abs(float(np.median(out[:90])) - 40.0) < 8.0
 
 
 def test_hidden_objects_are_ignored_or_background_as_asked() -> None:
