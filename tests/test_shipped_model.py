@@ -140,3 +140,14 @@ def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
     assert all(set(v) == {"median", "p95"} and v["median"] >= 0 for v in report["stages_ms"].values())
     assert report["frames"] == 8 and report["threads"] == 2 and report["fps"] > 0
     assert report["prior_matching_s_per_1000_images"] > 0
+    assert set(report["cpu"]) == {"model", "vnni", "avx2"} and report["cpu"]["model"]
+
+
+def test_bench_names_the_cpu_and_whether_it_has_vnni() -> None:
+    from tools.bench_cmd import cpu_summary
+
+    xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum\nflags\t\t: fpu sse2 avx2 avx512f avx512_vnni\n"
+    epyc = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse2 avx2\n\nprocessor\t: 1\n"
+    assert cpu_summary(xeon) == {"model": "Intel(R) Xeon(R) Platinum", "vnni": True, "avx2": True}
+    assert cpu_summary(epyc) == {"model": "AMD EPYC", "vnni": False, "avx2": True}
+    assert cpu_summary("") == {"model": "unknown", "vnni": False, "avx2": False}

@@ -25,6 +25,16 @@ from tools.priors_cmd import load_ground_truth, matching_row
 WARMUP = 5
 
 
+def cpu_summary(cpuinfo: str) -> dict[str, object]:
+    """The CPU the figures were measured on, from ``/proc/cpuinfo`` text: its model and whether it has VNNI,
+    the int8 dot product without which int8 runs slower relative to fp32 (and full-range int8 weights overflow)."""
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")),
+                 "unknown")
+    flags = set(next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")),
+                     []))
+    return {"model": model, "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}), "avx2": "avx2" in flags}
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, help="a recording (labels optional)")
     parser.add_argument("--model", default="models/binpick-pens.int8.onnx", help="ONNX model with its card")
@@ -62,9 +72,12 @@ def main(args: argparse.Namespace) -> int:
         "model": str(args.model),
         "prior_matching_s_per_1000_images": None if matching is None else round(float(matching), 3),
         "precision": detector.card.precision,
+        "cpu": cpu_summary(Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""),
     }
     write_json_atomic(args.json, report)
-    print(f"{args.frames} cycles, {args.threads} threads, {detector.card.precision}: " + ", ".join(
+    cpu = report["cpu"]
+    print(f"{args.frames} cycles, {args.threads} threads, {detector.card.precision}, {cpu['model']} "
+          f"({'VNNI' if cpu['vnni'] else 'no VNNI'}): " + ", ".join(
         f"{s} {report['stages_ms'][s]['median']:.2f}" for s in STAGES) + f" ms (median); {report['fps']} fps")
     if matching is not None:
         print(f"prior matching: {matching:.2f} s per 1000 images")
