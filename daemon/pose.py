@@ -114,16 +114,23 @@ class DepthPatch:
     """(P,) bool: pixel p lies in the inner quad."""
 
     def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, float]:
-        """Which valid inner pixels (mask over ``px``) lie outside the ``exclude``-th other quads, if that
-        leaves enough depth, and the valid share of the region used.
+        """Which valid inner pixels (mask over ``px``) lie outside the ``exclude``-th other quads, and the valid
+        share of the region used.
 
-        A pen buried in a pile, covered everywhere but a few pixels, keeps its whole inner quad instead.
+        Where leaving all of them out would leave too little depth (a pen buried in a pile), they are left out
+        one by one in the order given, as long as enough depth remains.
         """
         region = self.inner
         if len(exclude):
             exclusive = self.inner & ~self.covered[list(exclude)].any(axis=0)
             if np.count_nonzero(exclusive & self.valid) >= MIN_DEPTH_PIXELS:
                 region = exclusive
+            else:
+                for m in exclude:
+                    fewer = region & ~self.covered[m]
+                    if np.count_nonzero(fewer & self.valid) < MIN_DEPTH_PIXELS:
+                        break
+                    region = fewer
         share = float(np.count_nonzero(region & self.valid)) / max(1, int(np.count_nonzero(region)))
         return region[self.valid], share
 
@@ -448,10 +455,12 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
 
     Where two boxes overlap, the depth belongs to the upper object. Which one that is follows from each box's
-    rough height, the median over the pixels no other box covers: a box more than half a part thickness
-    higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there), so a pen in
-    a pile keeps its own surface and never takes the height of the pen across it. ``occluders`` (N,) bool marks
-    the boxes that may cover others (None: all), so that an unsure detection cannot hide a sure one's depth.
+    rough height, the median over the pixels no other box covers (in a pile, where others cover nearly all of
+    a box, over those that the highest of them leave, by a first such estimate): a box more than half a part
+    thickness higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there),
+    so a pen in a pile keeps its own surface and never takes the height of the pen across it. ``occluders``
+    (N,) bool marks the boxes that may cover others (None: all), so that an unsure detection cannot hide a sure
+    one's depth.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     cover = np.ones(len(boxes), bool) if occluders is None else np.asarray(occluders, bool)
@@ -461,14 +470,25 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     patches = _patches(boxes, H_inv, depth_mm, [[quads[j] for j in o] for o in others])
     points = [_board_points(p.px, p.depth_mm, K_inv, pose) for p in patches]
     origin, rays = _axis_rays(boxes, H_inv, K_inv, pose)
-    rough = []
-    for p, pts, o in zip(patches, points, others, strict=True):
-        keep, _ = p.select(range(len(o)))
-        rough.append(median(-pts[keep, 2]) if np.count_nonzero(keep) >= MIN_DEPTH_PIXELS else None)
+
+    def rough_heights(exclude: list[list[int]]) -> list[float | None]:
+        """Each box's median height over its pixels outside the other boxes (``DepthPatch.select``)."""
+        out: list[float | None] = []
+        for p, pts, ex in zip(patches, points, exclude, strict=True):
+            keep, _ = p.select(ex)
+            out.append(median(-pts[keep, 2]) if np.count_nonzero(keep) >= MIN_DEPTH_PIXELS else None)
+        return out
+
+    def highest_first(k: int, heights: list[float | None]) -> list[int]:
+        """Box k's others (indices into ``others[k]``), the highest first (unmeasured ones last)."""
+        return sorted(range(len(others[k])), key=lambda m: -(heights[others[k][m]] or -np.inf))
+
+    first = rough_heights([list(range(len(o))) for o in others])
+    rough = rough_heights([highest_first(k, first) for k in range(len(boxes))])
     poses = []
     for k, (p, pts) in enumerate(zip(patches, points, strict=True)):
-        above = [m for m, j in enumerate(others[k]) if rough[j] is not None
-                 and (rough[k] is None or rough[j] > rough[k] + part_thickness_mm / 2)]
+        above = [m for m in highest_first(k, rough) if rough[others[k][m]] is not None
+                 and (rough[k] is None or rough[others[k][m]] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
         poses.append(_pose_from_depth(origin, rays[k], pts, keep, share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,

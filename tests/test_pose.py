@@ -80,6 +80,24 @@ def test_pen_across_another_keeps_each_its_own_height() -> None:
     assert lower.position_mm[2] > 25.0 and upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
 
 
+def test_a_pen_covered_by_a_higher_and_over_a_lower_neighbour_keeps_its_height() -> None:
+    """A pen (20 mm) lies over a crossing pen (10 mm) at one end and under a pen along it (35 mm) elsewhere: no
+    pixel of it lies outside both neighbours' boxes, but leaving out the higher one first keeps its own surface."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    boxes = np.array([[150.0, 150.0, 70.0, 18.0, 0.0],    # the pen
+                      [170.0, 151.0, 70.0, 22.0, 3.0],    # the pen along it, on top
+                      [128.0, 150.0, 70.0, 18.0, 90.0]])  # the pen across its end, under it
+    depth = _flat_depth(pose, 0.0)
+    for k, h in ((2, 10.0), (0, 20.0), (1, 35.0)):  # painted from the bottom up
+        mask = np.zeros(depth.shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, boxes[k][None])[0]).astype(np.int32), 1)
+        depth[mask > 0] = pose.t[2] - h
+    heights = [p.position_mm[2] for p in metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0,
+                                                      part_thickness_mm=0.0)]
+    assert heights == pytest.approx([20.0, 35.0, 10.0], abs=0.6)
+
+
 def test_a_frame_without_boxes_has_no_poses() -> None:
     pose = _straight_down()
     assert metric_poses(np.zeros((0, 5)), np.linalg.inv(_roi_homography(pose)), _flat_depth(pose, 0.0), K, pose,
