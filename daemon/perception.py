@@ -36,6 +36,8 @@ from daemon.pose import (
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
+FLOOR_SHARE = 0.5
+"""A box whose measured top is lower than this share of the part thickness above the table sees the floor."""
 
 
 @dataclass
@@ -105,11 +107,24 @@ class Perception:
         t4 = time.perf_counter()
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
+            det, poses = self._off_the_floor(det, poses)
             det = replace(det, boxes=self._centred_on_poses(det.boxes, poses, view, K))
         t5 = time.perf_counter()
         timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2) * 1e3, decode_nms=(t4 - t3) * 1e3,
                        pose=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3)
         return PerceptionResult(view, roi, det, poses, timings, check)
+
+    def _off_the_floor(self, det: Detections, poses: list[Pose]) -> tuple[Detections, list[Pose]]:
+        """The detections without those whose depth shows the floor: a box measured lower than half a part
+        thickness above the table holds no part; it lies between parts (third validation set: 3288 such
+        boxes, 10 of them above the operating threshold, one matched to a pen, 47 mm off)."""
+        floor = np.array([not p.low_confidence and p.position_mm[2] < FLOOR_SHARE * self.part_thickness_mm
+                          for p in poses], bool)
+        if not floor.any():
+            return det, poses
+        keep = np.flatnonzero(~floor)
+        return (Detections(det.boxes[keep], det.scores[keep], det.class_ids[keep]),
+                [poses[k] for k in keep])
 
     def _centred_on_poses(self, boxes: np.ndarray, poses: list[Pose], view: RoiView, K: np.ndarray) -> np.ndarray:
         """The boxes centred on their poses' middles (those measured in the depth): the ends of a part in the

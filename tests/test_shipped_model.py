@@ -106,6 +106,32 @@ def test_eval_threshold_leaves_the_daemons_detections_and_poses_as_they_are(dete
     assert unsure > 0
 
 
+def test_boxes_whose_depth_shows_the_floor_are_dropped_and_no_pen_with_them(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """Between the pens of a pile the network scores boxes over the bin floor; a part's top lies at least half its
+    thickness above the table, so those boxes go, and no pen is lost with them."""
+    import daemon.perception
+
+    generate(tmp_path / "rec", 8, seed=9191, preset="paper", progress=False)
+    rec = Recording(tmp_path / "rec")
+    perception = Perception(rec.info.board, Detector(SHIPPED, score_threshold=0.05))
+    floor_mm = daemon.perception.FLOOR_SHARE * perception.part_thickness_mm
+    dropped = 0
+    for f in rec:
+        monkeypatch.setattr(daemon.perception, "FLOOR_SHARE", 0.5)
+        kept = perception.process(f.color, f.depth, f.K)
+        monkeypatch.setattr(daemon.perception, "FLOOR_SHARE", -np.inf)
+        every = perception.process(f.color, f.depth, f.K)
+        on_floor = np.array([not p.low_confidence and p.position_mm[2] < floor_mm for p in every.poses], bool)
+        assert not any(not p.low_confidence and p.position_mm[2] < floor_mm for p in kept.poses)
+        assert len(kept.detections) == len(every.detections) - int(on_floor.sum())
+        gt = np.array([o.rbox for o in f.objects]).reshape(-1, 5)
+        if on_floor.any() and len(gt):  # a pen a dropped box overlaps is still found, by a box over the pen
+            assert _found(kept.detections.boxes, gt)[_found(every.detections.boxes[on_floor], gt)].all()
+        dropped += int(on_floor.sum())
+    assert dropped > 10
+
+
 def test_eval_lists_and_draws_the_largest_position_errors(tmp_path: Path) -> None:
     """``binpick eval --worst N``: the N matched objects farthest off, largest first, the first of them the
     report's maximum, and with ``--plots`` a picture of each of their frames."""
