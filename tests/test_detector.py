@@ -118,6 +118,11 @@ def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
     assert sum(n.op_type == "QuantizeLinear" for n in graph.node) > 5
     weights = [i for i in graph.initializer if len(i.dims) == 4 and i.dims[0] > 1]  # not the (1, C, 1, 1) mean
     assert weights and all(w.data_type == onnx.TensorProto.INT8 for w in weights)  # per-channel int8 weights
+    from onnx.numpy_helper import to_array
+
+    # 7-bit weights: a CPU without VNNI adds pairs of uint8 x int8 products in 16 bits, which 8-bit ones overflow
+    assert all(int(abs(to_array(w).astype(int)).max()) <= 64 for w in weights)  # 2 x 255 x 64 < 2 ** 15
+    assert int8.card.weight_bits == 7 and fp32.card.weight_bits is None
     loc_q, conf_q = int8.infer(roi)
     assert loc_q.shape == loc_o.shape and conf_q.shape == conf_o.shape
     assert np.corrcoef(conf_q[:, 1] - conf_q[:, 0], conf_o[:, 1] - conf_o[:, 0])[0, 1] > 0.9
@@ -128,6 +133,23 @@ def _copy_model(src: Path, dst: Path) -> Path:
     (dst / src.name).write_bytes(src.read_bytes())
     card_path(dst / src.name).write_text(card_path(src).read_text())
     return dst / src.name
+
+
+def test_full_range_int8_weights_are_reported_on_a_cpu_without_vnni(tiny: dict[str, Path], tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch,
+                                                                    caplog: pytest.LogCaptureFixture) -> None:
+    import daemon.detect.detector
+
+    old = _copy_model(tiny["int8"], tmp_path / "old")  # a card from before weight_bits: 8-bit weights
+    card = json.loads(card_path(old).read_text())
+    del card["weight_bits"]
+    card_path(old).write_text(json.dumps(card))
+    for vnni, model, warned in ((False, old, True), (True, old, False), (False, tiny["int8"], False),
+                                (False, tiny["fp32"], False)):
+        monkeypatch.setattr(daemon.detect.detector, "this_cpu", lambda v=vnni: {"model": "test CPU", "vnni": v})
+        caplog.clear()
+        Detector(model)
+        assert ("without VNNI (test CPU)" in caplog.text) == warned, (vnni, model)
 
 
 def _refused_with_card(src: Path, folder: Path, match: str, **edits: object) -> None:

@@ -170,7 +170,7 @@ def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
 
 
 def test_bench_names_the_cpu_and_whether_it_has_vnni() -> None:
-    from tools.bench_cmd import cpu_summary
+    from daemon.detect.cpu import cpu_summary
 
     xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum\nflags\t\t: fpu sse2 avx2 avx512f avx512_vnni\n"
     epyc = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse2 avx2\n\nprocessor\t: 1\n"

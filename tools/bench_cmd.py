@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from daemon.atomic import write_json_atomic
+from daemon.detect.cpu import this_cpu
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError
 from daemon.perception import STAGES, Perception
@@ -23,16 +24,6 @@ from tools.cli import int_at_least
 from tools.priors_cmd import load_ground_truth, matching_row
 
 WARMUP = 5
-
-
-def cpu_summary(cpuinfo: str) -> dict[str, object]:
-    """The CPU the figures were measured on, from ``/proc/cpuinfo`` text: its model and whether it has VNNI,
-    the int8 dot product without which int8 runs slower relative to fp32 (and full-range int8 weights overflow)."""
-    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")),
-                 "unknown")
-    flags = set(next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")),
-                     []))
-    return {"model": model, "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}), "avx2": "avx2" in flags}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
         "model": str(args.model),
         "prior_matching_s_per_1000_images": None if matching is None else round(float(matching), 3),
         "precision": detector.card.precision,
-        "cpu": cpu_summary(Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""),
+        "cpu": this_cpu(),
     }
     write_json_atomic(args.json, report)
     cpu = report["cpu"]

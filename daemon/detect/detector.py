@@ -6,14 +6,18 @@ count — so a bad model stops the daemon at start-up, not in the middle of a sh
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
+from daemon.detect.cpu import this_cpu
 from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card, sha256_file
 from daemon.detect.postprocess import Detections, postprocess
 from daemon.detect.priors import make_priors, prior_count
+
+log = logging.getLogger("binpick.detector")
 
 
 def session_options(threads: int) -> ort.SessionOptions:
@@ -46,6 +50,10 @@ class Detector:
         except Exception as e:  # ORT raises its own exception types for unreadable graphs
             raise ModelError(f"{self.model_path}: ONNX Runtime cannot load it ({e})") from None
         self._check_shapes()
+        if self.card.precision == "int8" and (self.card.weight_bits or 8) > 7 and not this_cpu()["vnni"]:
+            log.warning("%s: int8 weights at full range on a CPU without VNNI (%s) may overflow and give other "
+                        "detections than where the model was checked; re-export it with binpick export (7-bit "
+                        "weights) or use its fp32 model", self.model_path, this_cpu()["model"])
         self.priors = make_priors(self.card.priors)
         self.score_threshold = self.card.score_threshold if score_threshold is None else score_threshold
         self.nms_iou = self.card.nms_iou if nms_iou is None else nms_iou

@@ -2,7 +2,10 @@
 
 int8 follows DESIGN.md: ``quant_pre_process`` then ``quantize_static`` with per-channel int8 weights and
 **uint8 activations** (U8S8: every convolution fuses into QLinearConv; the S8S8 default runs slower than
-fp32), calibrated on real ROI crops. Prior decoding and NMS stay out of the graph (NumPy at run time).
+fp32), calibrated on real ROI crops. The weights use 7 of their 8 bits (``reduce_range``): a CPU without VNNI
+(AVX2, many industrial PCs) adds pairs of uint8 × int8 products in 16 bits, which full-range weights overflow, so
+the same model would give other detections on another CPU (ONNX Runtime's quantization guide; docs/detector.md).
+Prior decoding and NMS stay out of the graph (NumPy at run time).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from tools.train.data import RoiSample, to_tensor_layout
 from tools.train.network import DRBoxNet
 
 OPSET = 17
+INT8_WEIGHT_BITS = 7
+"""The int8 weights' range (``reduce_range``): no overflow on CPUs without VNNI (module docstring)."""
 
 
 def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
@@ -52,13 +57,14 @@ class _RoiReader(CalibrationDataReader):
 
 
 def quantize_int8(fp32_path: Path, int8_path: Path, calibration: list[np.ndarray]) -> None:
-    """Static int8 quantisation (QDQ, per-channel weights, uint8 activations) calibrated on ROI images."""
+    """Static int8 quantisation (QDQ, per-channel 7-bit weights, uint8 activations) calibrated on ROI images."""
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         out = Path(tmp) / "int8.onnx"
         quantize_static(str(pre), str(out), _RoiReader(calibration), quant_format=QuantFormat.QDQ,
-                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        per_channel=True, reduce_range=True, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.Percentile,
                         extra_options={"CalibPercentile": 99.999})
         int8_path.write_bytes(out.read_bytes())
@@ -83,7 +89,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
         input_size_px=int(meta["priors"]["image_size"]), input_channels=channels,
         input_layout=INPUT_LAYOUTS[channels], score_threshold=score_threshold, nms_iou=nms_iou,
         nms_iou_unsure=nms_iou_unsure,
-        gflops=round(float(meta["gflops"]), 3),
+        gflops=round(float(meta["gflops"]), 3), weight_bits=INT8_WEIGHT_BITS if precision == "int8" else None,
         training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
                   "lr": cfg["lr"], "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
