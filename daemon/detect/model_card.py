@@ -52,8 +52,8 @@ class ModelCard:
     curve, while the boxes above the threshold stay exactly as they are."""
     gflops: float = 0.0
     weight_bits: int | None = None
-    """int8 models: the bits of its weights' range: 7 computes the same on every x86 CPU; 8 (cards without the
-    key) may overflow on a CPU without VNNI (:mod:`daemon.detect.cpu`)."""
+    """int8 models: the bits of its weights' range: 7 cannot overflow on any x86 CPU; 8 (cards without
+    the key) may overflow on a CPU without VNNI (:mod:`daemon.detect.cpu`)."""
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     format: str = CARD_FORMAT
