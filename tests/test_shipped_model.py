@@ -61,6 +61,7 @@ def test_int8_model_computes_what_its_fp32_source_does_on_this_cpu(detector: Det
     """int8 weights at full range overflow the 16-bit sums of a CPU without VNNI (AVX2), and the same model then
     scores other boxes than on the machine it was checked on (up to 0.42 apart, offsets 1.7 apart); with 7-bit
     weights the int8 model stays within 0.17 of fp32 everywhere, on any x86 CPU."""
+    from daemon.detect.postprocess import class_probabilities
     from daemon.height_map import roi_height_map
 
     fp32 = Detector(SHIPPED.with_name("binpick-pens.onnx"))
@@ -71,7 +72,7 @@ def test_int8_model_computes_what_its_fp32_source_does_on_this_cpu(detector: Det
         result = Perception(rec.info.board, detector).process(f.color, f.depth, f.K)
         height = roi_height_map(f.depth, result.view.H, f.K, result.view.pose, detector.size)
         (loc8, conf8), (loc32, conf32) = detector.infer(result.roi, height), fp32.infer(result.roi, height)
-        score8, score32 = (1.0 / (1.0 + np.exp(c[:, 0] - c[:, 1])) for c in (conf8, conf32))
+        score8, score32 = (class_probabilities(c)[:, 1] for c in (conf8, conf32))
         assert np.abs(score8 - score32).max() < 0.25
         on_pen = score32 > 0.5
         assert np.abs(loc8[on_pen] - loc32[on_pen]).max() < 0.8
