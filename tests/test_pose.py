@@ -167,6 +167,26 @@ def test_height_fit_keeps_to_a_steep_part_under_a_flat_one_across_it() -> None:
     assert h0 == pytest.approx(184.0, abs=1.0) and slope == pytest.approx(-0.42, abs=0.03)
 
 
+def test_height_fit_keeps_to_a_part_that_another_lying_on_it_covers_mostly() -> None:
+    """A part with 60 % of its strip under a part lying on it (15 mm higher, no sure box over it): its own top is
+    the lower surface, although the upper one has more samples."""
+    rng = np.random.default_rng(2)
+    s = rng.uniform(-50.0, 50.0, 500)
+    h = 40.0 + rng.normal(0.0, 0.8, len(s))
+    h[s > -10.0] += 15.0
+    h0, slope = fit_height_along_axis(s, h)
+    assert h0 == pytest.approx(40.0, abs=1.0) and slope == pytest.approx(0.0, abs=0.03)
+
+
+def test_height_fit_ignores_a_little_lower_depth_in_the_strip() -> None:
+    """15 % of the strip seeing the floor past a part's end (a box a little long): the part's top stays."""
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-50.0, 50.0, 500)
+    h = 40.0 + rng.normal(0.0, 0.8, len(s))
+    h[s > 35.0] = rng.normal(0.0, 0.8, np.count_nonzero(s > 35.0))
+    assert fit_height_along_axis(s, h)[0] == pytest.approx(40.0, abs=1.0)
+
+
 def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int = 0,
              over: tuple[tuple[float, float], ...] = ()) -> tuple[np.ndarray, np.ndarray]:
     """Depth samples along an axis: heights 0 (± noise) on a part between ``ends``, ``beyond`` past each end,
