@@ -40,6 +40,10 @@ PART_THICKNESS_MM = 15.0
 STRIP_LENGTH, STRIP_WIDTH = 1.2, 0.5
 """The strip along the box's axis (shares of its length and width) whose depth shows where the part ends: 10 %
 of its length past each end (on the second validation set 1.2 gave 2.97 mm, 1.3 3.02 mm, 1.5 3.05 mm)."""
+FAR_STRIP_LENGTH = 1.5
+"""The longer strip (share of the box's length) in which a part's other end is looked for, a part's length from
+the one end seen, where the usual strip does not show it (:func:`middle_offset`; second validation set 1.50 →
+1.44 mm, third 1.61 → 1.54 mm; 1.8 or 2.1 no better; searched within the usual strip only, 1.47 / 1.58 mm)."""
 END_SEARCH_MM = 20.0
 """How far on either side of each box end the part's end is looked for in the depth."""
 END_LENGTH_TOLERANCE_MM = 12.0
@@ -102,8 +106,8 @@ def _scaled_quads_px(H_inv: np.ndarray, boxes: np.ndarray, length: float, width:
 
 @dataclass(frozen=True)
 class DepthPatch:
-    """The depth over one object's axis strip: its valid pixels, which of them lie in the inner quad whose depth
-    measures the object, and, per other quad, which of them it covers."""
+    """The depth over one object's axis strip: its valid pixels, which of them lie in the usual strip and in the
+    inner quad whose depth measures the object, and, per other quad, which of them it covers."""
 
     px: np.ndarray
     """Pixels (N, 2) with valid depth."""
@@ -116,6 +120,8 @@ class DepthPatch:
     """(P,) bool: pixel p has depth (the N above, in order)."""
     inner: np.ndarray
     """(P,) bool: pixel p lies in the inner quad."""
+    near: np.ndarray
+    """(P,) bool: pixel p lies in the usual strip (the others, farther along, only in the far one)."""
 
     def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, float]:
         """Which valid inner pixels (mask over ``px``) lie outside the ``exclude``-th other quads, and the valid
@@ -139,23 +145,24 @@ class DepthPatch:
         return region[self.valid], share
 
 
-def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray], inner_px: np.ndarray
-                ) -> DepthPatch:
-    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it), and their
-    coverage by each of ``others_px`` (image quads)."""
+def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray], inner_px: np.ndarray,
+                near_px: np.ndarray) -> DepthPatch:
+    """The depth pixels inside ``quad_px``, which of them lie inside ``near_px`` and ``inner_px`` (quads within it,
+    the inner one within the near one), and their coverage by each of ``others_px`` (image quads)."""
     window = quad_window(quad_px, depth_mm.shape)
     xs = ys = np.zeros(0, np.int32)
     if window is not None:
         x0, y0, x1, y1 = window
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         fill_quad(mask, quad_px, (x0, y0), 1)
-        fill_quad(mask, inner_px, (x0, y0), 2)
+        fill_quad(mask, near_px, (x0, y0), 2)
+        fill_quad(mask, inner_px, (x0, y0), 3)
         xs, ys = mask_pixels(mask)
     if not len(xs):  # off the image or empty
         none = np.zeros(0, bool)
-        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
+        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none, none)
     values = depth_mm[y0:y1, x0:x1][ys, xs]
-    inner = mask[ys, xs] == 2
+    inner = mask[ys, xs] == 3
     # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
     covered = np.zeros((len(others_px), len(ys)), bool)
     at = np.flatnonzero(inner)
@@ -171,7 +178,7 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     valid = values > 0
     px = np.empty((np.count_nonzero(valid), 2))
     px[:, 0], px[:, 1] = xs[valid] + x0, ys[valid] + y0
-    return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
+    return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner, mask[ys, xs] >= 2)
 
 
 def median(values: np.ndarray) -> float:
@@ -301,7 +308,7 @@ def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
 
 
 def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_length_mm: float,
-                  part_length_mm: float = 0.0) -> float | None:
+                  part_length_mm: float = 0.0, near: np.ndarray | None = None) -> float | None:
     """Axis offset of the part's middle from s = 0 (the box's middle) from the depth samples along it (as in
     :func:`find_end`), or None to keep the box's middle.
 
@@ -311,20 +318,40 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
       guesses where a hidden end is (boxes 10–20 px off along such pens).
     - No end seen: the box's middle, moved just enough that the part, ``part_length_mm`` long, still covers all
       of its own depth on both sides (:func:`reach`), unless that depth reaches farther than the part is long.
+    - One end seen and neither of the above: the other end looked for a part's length from it, also in the
+      samples past the usual strip; both, about a part's length apart, put the middle between them.
 
-    ``part_length_mm`` 0 takes the box's length. An end seen with the other one unclear leaves the box's middle:
-    real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels. So
-    does a middle from one end or the extent that would put the part over lower depth (``MAX_LOWER_SHARE``).
+    The usual strip's samples (``near``, bool over them; None: all) serve all but that last search. ``part_length_mm``
+    0 takes the box's length. An end seen with the other one unclear, also a part's length away, leaves the box's
+    middle: real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels.
+    So does a middle from one end or the extent that would put the part over lower depth (``MAX_LOWER_SHARE``).
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
     length = part_length_mm or box_length_mm
-    ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # the samples near either end, for the cover checks
-    s, dh = s_mm[ends], dh_mm[ends]
-    plus = find_end(s_mm, dh_mm, thickness_mm, box_length_mm / 2)
-    minus = find_end(-s_mm, dh_mm, thickness_mm, box_length_mm / 2)
+    strip_s, strip_dh = (s_mm, dh_mm) if near is None else (s_mm[near], dh_mm[near])
+    plus = find_end(strip_s, strip_dh, thickness_mm, box_length_mm / 2)
+    minus = find_end(-strip_s, strip_dh, thickness_mm, box_length_mm / 2)
     if plus is not None and minus is not None:
         return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
+    offset = _offset_without_both_ends(strip_s, strip_dh, plus, minus, thickness_mm, box_length_mm, length)
+    if offset is not None or (plus is None and minus is None):
+        return offset
+    seen, sign = (plus, 1.0) if plus is not None else (minus, -1.0)
+    if length <= seen:
+        return None
+    other = find_end(-sign * s_mm, dh_mm, thickness_mm, length - seen)
+    if other is None or abs(seen + other - length) > END_LENGTH_TOLERANCE_MM:
+        return None
+    return sign * 0.5 * (seen - other)
+
+
+def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float | None, minus: float | None,
+                              thickness_mm: float, box_length_mm: float, length: float) -> float | None:
+    """:func:`middle_offset` from one end seen (``plus`` or ``minus``, the other under a higher object) or from the
+    extent of the part's depth (neither seen)."""
+    ends = np.abs(np.abs(s_mm) - box_length_mm / 2) < END_SEARCH_MM  # the samples near either end, for the cover checks
+    s, dh = s_mm[ends], dh_mm[ends]
     if plus is not None:
         offset = plus - length / 2 if end_covered(-s, dh, thickness_mm, box_length_mm / 2) else None
     elif minus is not None:
@@ -377,11 +404,12 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def _patches(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[Sequence[np.ndarray]]
              ) -> list[DepthPatch]:
-    """Each box's depth patch: its axis strip past both ends, whose inner quad measures the height, with the
-    coverage by its ``others_px``."""
+    """Each box's depth patch: its far axis strip, the usual one within it, and the inner quad that measures the
+    height, with the coverage by its ``others_px``."""
+    far = _scaled_quads_px(H_inv, boxes, FAR_STRIP_LENGTH, STRIP_WIDTH)
     strips = _scaled_quads_px(H_inv, boxes, STRIP_LENGTH, STRIP_WIDTH)
     inners = _scaled_quads_px(H_inv, boxes, INNER_LENGTH, INNER_WIDTH)
-    return [depth_patch(depth_mm, s, o, i) for s, i, o in zip(strips, inners, others_px, strict=True)]
+    return [depth_patch(depth_mm, f, o, i, s) for f, s, i, o in zip(far, strips, inners, others_px, strict=True)]
 
 
 def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardPose) -> np.ndarray:
@@ -406,7 +434,7 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     keep, share = patch.select(range(len(exclude_px)))
     strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
     origin, rays = _axis_rays(rbox[None], H_inv, K_inv, pose)
-    return _pose_from_depth(origin, rays[0], strip, keep, share,
+    return _pose_from_depth(origin, rays[0], strip, keep, patch.near[patch.valid], share,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                             part_length_mm=part_length_mm, min_valid_share=min_valid_share)
 
@@ -423,13 +451,13 @@ def _axis_rays(boxes: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: Bo
     return origin, dirs.reshape(-1, 3, 3)
 
 
-def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, keep: np.ndarray, share: float, *,
-                     fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float,
+def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, keep: np.ndarray, near: np.ndarray,
+                     share: float, *, fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float,
                      min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the depth of the object's axis strip (:func:`_patches`), back-projected into the
-    board frame (N, 3), of which ``keep`` measures the object: the box's rays (:func:`_axis_rays`) met at the
-    part's height, its middle moved along the axis to where the part's ends in the depth put it
-    (:func:`middle_offset`)."""
+    """``metric_pose`` from the depth of the object's far axis strip (:func:`_patches`), back-projected into the
+    board frame (N, 3), of which ``keep`` measures the object and ``near`` lies in the usual strip: the box's rays
+    (:func:`_axis_rays`) met at the part's height, its middle moved along the axis to where the part's ends in
+    the depth put it (:func:`middle_offset`)."""
     centre_dir, end_dirs = rays[:1], rays[1:]
     low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
     slope = 0.0
@@ -447,7 +475,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     if not low:
         s0 = float((middle[:2] - guess[:2]) @ axis)  # s is measured from guess
         offset = middle_offset(s - s0, heights - (h + slope * s), part_thickness_mm,
-                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm)
+                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm, near)
         if offset is not None:
             middle = middle + offset * np.array([axis[0], axis[1], 0.0])
             h += slope * offset
@@ -498,7 +526,7 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m in highest_first(k, rough) if rough[others[k][m]] is not None
                  and (rough[k] is None or rough[others[k][m]] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(origin, rays[k], pts, keep, share,
+        poses.append(_pose_from_depth(origin, rays[k], pts, keep, p.near[p.valid], share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
                                       part_length_mm=part_length_mm))
     return poses

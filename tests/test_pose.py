@@ -220,6 +220,16 @@ def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() 
     assert middle_offset(s, dh, 15.0, 124.0, 130.0) is None
 
 
+def test_the_other_end_is_looked_for_a_part_length_from_the_end_seen() -> None:
+    """A 130 mm part from −80 to 50 mm, its box (134 mm) 15 mm off along it: the usual strip (±80 mm) sees the end
+    at 50 mm but stops at the other; past the strip the depth shows it, a part's length away. Without the samples
+    past the strip the box's middle stays."""
+    s, dh = _profile((-80.0, 50.0), (-15.0, -15.0))
+    near = np.abs(s) <= 0.6 * 134.0
+    assert middle_offset(s, dh, 15.0, 134.0, 130.0, near) == pytest.approx(-15.0, abs=0.5)
+    assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0) is None
+
+
 def test_a_part_hidden_at_both_ends_covers_all_of_its_own_depth() -> None:
     """Seen only from −35 to 75 mm, a 130 mm part cannot have its middle at the box's 0: it must lie within
     65 mm of both, so it moves to 10 mm (its true middle, 20 mm, cannot be told); a box whose middle fits the
