@@ -30,10 +30,13 @@ LINE_CLEAN_SHARE = 0.9
 """A first line with this share of the samples within the band is kept as it is (most parts: cheap)."""
 LINE_SCORED_SAMPLES = 128
 """About how many samples count each candidate line's inliers."""
-OWN_LINE_SHARE = 0.35
-"""The lowest candidate line with at least this share of the samples within its band is the part's own top:
-what else lies in its strip lies on it (third validation set: matches > 15 mm 14 → 10, position 1.63 → 1.61 mm;
-second: 6 → 3, 1.58 → 1.50 mm; 0.25, 0.3, 0.4 or 0.45 no better on either; the most inliers, before)."""
+OWN_LINE_SHARE, OWN_LINE_GAP_MM = 0.35, 5.0
+"""The lowest candidate line with at least this share of the samples within its band is the part's own top where
+it lies at least ``OWN_LINE_GAP_MM`` below the best-supported line: what else lies in its strip lies on it (third
+validation set: matches > 15 mm 14 → 10, position 1.63 → 1.61 mm; second: 6 → 3, 1.58 → 1.50 mm; 0.25, 0.3, 0.4
+or 0.45 no better on either; the most inliers, before). The gap keeps a tilted part's own line against a flatter
+one that crosses it (with the far-end search: second set 1.44 → 1.43 mm, third 1.54 → 1.53 mm; 0, 3, 4, 6, 7.5
+or 10 mm no better on both)."""
 _BIN_PAIRS = np.triu_indices(LINE_BINS, 1)
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
@@ -210,10 +213,11 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     sure box covers, one under an end) lies off that line, wherever it is. The line through the samples within
     a few MADs of the median height is kept if nearly all samples lie within ``LINE_BAND_MM`` of it. Otherwise
     candidate lines join the medians of ``LINE_BINS`` stretches along the axis, pairwise, besides the flat line
-    at the median height; the lowest (at s = 0) of those with ``OWN_LINE_SHARE`` of the samples within the band
-    wins (the most supported one where none has) and is refitted to those. The depth over a part that does not
-    belong to it is that of parts lying on it, higher, even where they cover most of it; the lowest well-supported
-    line is the part. (The first line alone was pulled by a pen across a steeply tilted one: 15 mm too high.)
+    at the median height; the one with the most samples within the band wins, or the lowest (at s = 0) of those
+    with ``OWN_LINE_SHARE`` of them where it lies ``OWN_LINE_GAP_MM`` lower, and is refitted to those. The depth
+    over a part that does not belong to it is that of parts lying on it, higher, even where they cover most of it;
+    the lowest well-supported line is the part. (The first line alone was pulled by a pen across a steeply tilted
+    one: 15 mm too high.)
     """
     med = median(h_mm)
     mad = median(np.abs(h_mm - med))
@@ -240,8 +244,10 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     step = max(1, n // LINE_SCORED_SAMPLES)  # every step-th sample scores the lines: as good, far cheaper
     scored = np.abs(h[::step] - heights[:, None] - slopes[:, None] * s[::step]) <= LINE_BAND_MM
     support = np.count_nonzero(scored, axis=1)
+    best = int(np.argmax(support))
     own = np.flatnonzero(support >= OWN_LINE_SHARE * scored.shape[1])
-    best = int(own[np.argmin(heights[own])]) if len(own) else int(np.argmax(support))
+    if len(own) and heights[best] - heights[low := int(own[np.argmin(heights[own])])] >= OWN_LINE_GAP_MM:
+        best = low
     on = np.abs(h - heights[best] - slopes[best] * s) <= LINE_BAND_MM
     if not on.any():
         return med, 0.0

@@ -178,6 +178,19 @@ def test_height_fit_keeps_to_a_part_that_another_lying_on_it_covers_mostly() -> 
     assert h0 == pytest.approx(40.0, abs=1.0) and slope == pytest.approx(0.0, abs=0.03)
 
 
+def test_height_fit_keeps_a_tilted_part_against_a_flatter_line_a_little_below_it() -> None:
+    """A part tilted 11° whose strip past 10 mm sees a flat surface 3 mm below the part's line there: the flat line
+    through it and across the part has over a third of the samples and lies lower, but so little lower is no part
+    under a cover: the tilted part's line stays."""
+    rng = np.random.default_rng(4)
+    s = rng.uniform(-60.0, 60.0, 600)
+    h = 150.0 - 0.2 * s + rng.normal(0.0, 0.6, len(s))
+    past = s > 10.0
+    h[past] = 145.0 + rng.normal(0.0, 0.6, np.count_nonzero(past))
+    h0, slope = fit_height_along_axis(s, h)
+    assert h0 == pytest.approx(150.0, abs=1.0) and slope == pytest.approx(-0.2, abs=0.03)
+
+
 def test_height_fit_ignores_a_little_lower_depth_in_the_strip() -> None:
     """15 % of the strip seeing the floor past a part's end (a box a little long): the part's top stays."""
     rng = np.random.default_rng(3)
