@@ -8,8 +8,9 @@ at the box centre; kept to reproduce the reference method.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -109,8 +110,8 @@ def _scaled_quads_px(H_inv: np.ndarray, boxes: np.ndarray, length: float, width:
 
 @dataclass(frozen=True)
 class DepthPatch:
-    """The depth over one object's axis strip: its valid pixels, which of them lie in the usual strip and in the
-    inner quad whose depth measures the object, and, per other quad, which of them it covers."""
+    """The depth over one object's axis strip: its valid pixels, which of them lie in the inner quad whose depth
+    measures the object, and, per other quad, which of them it covers."""
 
     px: np.ndarray
     """Pixels (N, 2) with valid depth."""
@@ -123,8 +124,6 @@ class DepthPatch:
     """(P,) bool: pixel p has depth (the N above, in order)."""
     inner: np.ndarray
     """(P,) bool: pixel p lies in the inner quad."""
-    near: np.ndarray
-    """(P,) bool: pixel p lies in the usual strip (the others, farther along, only in the far one)."""
 
     def select(self, exclude: Sequence[int]) -> tuple[np.ndarray, float]:
         """Which valid inner pixels (mask over ``px``) lie outside the ``exclude``-th other quads, and the valid
@@ -148,24 +147,23 @@ class DepthPatch:
         return region[self.valid], share
 
 
-def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray], inner_px: np.ndarray,
-                near_px: np.ndarray) -> DepthPatch:
-    """The depth pixels inside ``quad_px``, which of them lie inside ``near_px`` and ``inner_px`` (quads within it,
-    the inner one within the near one), and their coverage by each of ``others_px`` (image quads)."""
+def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[np.ndarray], inner_px: np.ndarray
+                ) -> DepthPatch:
+    """The depth pixels inside ``quad_px``, which of them lie inside ``inner_px`` (a quad within it), and their
+    coverage by each of ``others_px`` (image quads)."""
     window = quad_window(quad_px, depth_mm.shape)
     xs = ys = np.zeros(0, np.int32)
     if window is not None:
         x0, y0, x1, y1 = window
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         fill_quad(mask, quad_px, (x0, y0), 1)
-        fill_quad(mask, near_px, (x0, y0), 2)
-        fill_quad(mask, inner_px, (x0, y0), 3)
+        fill_quad(mask, inner_px, (x0, y0), 2)
         xs, ys = mask_pixels(mask)
     if not len(xs):  # off the image or empty
         none = np.zeros(0, bool)
-        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none, none)
+        return DepthPatch(np.zeros((0, 2)), np.zeros(0), np.zeros((len(others_px), 0), bool), none, none)
     values = depth_mm[y0:y1, x0:x1][ys, xs]
-    inner = mask[ys, xs] == 3
+    inner = mask[ys, xs] == 2
     # coverage matters only where the depth is used: over the inner pixels, each other quad drawn in their bounds
     covered = np.zeros((len(others_px), len(ys)), bool)
     at = np.flatnonzero(inner)
@@ -181,7 +179,7 @@ def depth_patch(depth_mm: np.ndarray, quad_px: np.ndarray, others_px: Sequence[n
     valid = values > 0
     px = np.empty((np.count_nonzero(valid), 2))
     px[:, 0], px[:, 1] = xs[valid] + x0, ys[valid] + y0
-    return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner, mask[ys, xs] >= 2)
+    return DepthPatch(px, values[valid].astype(np.float64), covered, valid, inner)
 
 
 def median(values: np.ndarray) -> float:
@@ -314,7 +312,8 @@ def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
 
 
 def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_length_mm: float,
-                  part_length_mm: float = 0.0, near: np.ndarray | None = None) -> float | None:
+                  part_length_mm: float = 0.0,
+                  past: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None) -> float | None:
     """Axis offset of the part's middle from s = 0 (the box's middle) from the depth samples along it (as in
     :func:`find_end`), or None to keep the box's middle.
 
@@ -325,27 +324,30 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     - No end seen: the box's middle, moved just enough that the part, ``part_length_mm`` long, still covers all
       of its own depth on both sides (:func:`reach`), unless that depth reaches farther than the part is long.
     - One end seen and neither of the above: the other end looked for a part's length from it, also in the
-      samples past the usual strip; both, about a part's length apart, put the middle between them.
+      samples past the strip (``past``, fetched only then); both, about a part's length apart, put the middle
+      between them.
 
-    The usual strip's samples (``near``, bool over them; None: all) serve all but that last search. ``part_length_mm``
-    0 takes the box's length. An end seen with the other one unclear, also a part's length away, leaves the box's
-    middle: real pens' rounded ends drop out of the depth some millimetres early, which only the midpoint cancels.
-    So does a middle from one end or the extent that would put the part over lower depth (``MAX_LOWER_SHARE``).
+    ``part_length_mm`` 0 takes the box's length. An end seen with the other one unclear, also a part's length
+    away, leaves the box's middle: real pens' rounded ends drop out of the depth some millimetres early, which
+    only the midpoint cancels. So does a middle from one end or the extent that would put the part over lower
+    depth (``MAX_LOWER_SHARE``).
     """
     if thickness_mm <= 0 or len(s_mm) == 0:
         return None
     length = part_length_mm or box_length_mm
-    strip_s, strip_dh = (s_mm, dh_mm) if near is None else (s_mm[near], dh_mm[near])
-    plus = find_end(strip_s, strip_dh, thickness_mm, box_length_mm / 2)
-    minus = find_end(-strip_s, strip_dh, thickness_mm, box_length_mm / 2)
+    plus = find_end(s_mm, dh_mm, thickness_mm, box_length_mm / 2)
+    minus = find_end(-s_mm, dh_mm, thickness_mm, box_length_mm / 2)
     if plus is not None and minus is not None:
         return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
-    offset = _offset_without_both_ends(strip_s, strip_dh, plus, minus, thickness_mm, box_length_mm, length)
+    offset = _offset_without_both_ends(s_mm, dh_mm, plus, minus, thickness_mm, box_length_mm, length)
     if offset is not None or (plus is None and minus is None):
         return offset
     seen, sign = (plus, 1.0) if plus is not None else (minus, -1.0)
     if length <= seen:
         return None
+    if past is not None:
+        past_s, past_dh = past()
+        s_mm, dh_mm = np.concatenate([s_mm, past_s]), np.concatenate([dh_mm, past_dh])
     other = find_end(-sign * s_mm, dh_mm, thickness_mm, length - seen)
     if other is None or abs(seen + other - length) > END_LENGTH_TOLERANCE_MM:
         return None
@@ -410,12 +412,21 @@ def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def _patches(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[Sequence[np.ndarray]]
              ) -> list[DepthPatch]:
-    """Each box's depth patch: its far axis strip, the usual one within it, and the inner quad that measures the
-    height, with the coverage by its ``others_px``."""
-    far = _scaled_quads_px(H_inv, boxes, FAR_STRIP_LENGTH, STRIP_WIDTH)
+    """Each box's depth patch: its axis strip past both ends, whose inner quad measures the height, with the
+    coverage by its ``others_px``."""
     strips = _scaled_quads_px(H_inv, boxes, STRIP_LENGTH, STRIP_WIDTH)
     inners = _scaled_quads_px(H_inv, boxes, INNER_LENGTH, INNER_WIDTH)
-    return [depth_patch(depth_mm, f, o, i, s) for f, s, i, o in zip(far, strips, inners, others_px, strict=True)]
+    return [depth_patch(depth_mm, s, o, i) for s, i, o in zip(strips, inners, others_px, strict=True)]
+
+
+def _points_past_strip(depth_mm: np.ndarray, box: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray,
+                       pose: BoardPose) -> np.ndarray:
+    """The depth (board frame, N × 3) of a box's far strip (``FAR_STRIP_LENGTH``) past its usual one."""
+    far, strip = (_scaled_quads_px(H_inv, box[None], length, STRIP_WIDTH)[0]
+                  for length in (FAR_STRIP_LENGTH, STRIP_LENGTH))
+    patch = depth_patch(depth_mm, far, [], strip)
+    past = ~patch.inner[patch.valid]
+    return _board_points(patch.px[past], patch.depth_mm[past], K_inv, pose)
 
 
 def _board_points(px: np.ndarray, z: np.ndarray, K_inv: np.ndarray, pose: BoardPose) -> np.ndarray:
@@ -440,9 +451,10 @@ def metric_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np
     keep, share = patch.select(range(len(exclude_px)))
     strip = _board_points(patch.px, patch.depth_mm, K_inv, pose)
     origin, rays = _axis_rays(rbox[None], H_inv, K_inv, pose)
-    return _pose_from_depth(origin, rays[0], strip, keep, patch.near[patch.valid], share,
+    return _pose_from_depth(origin, rays[0], strip, keep, share,
                             fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
-                            part_length_mm=part_length_mm, min_valid_share=min_valid_share)
+                            part_length_mm=part_length_mm, min_valid_share=min_valid_share,
+                            points_past=partial(_points_past_strip, depth_mm, rbox, H_inv, K_inv, pose))
 
 
 def _axis_rays(boxes: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: BoardPose
@@ -457,13 +469,13 @@ def _axis_rays(boxes: np.ndarray, H_inv: np.ndarray, K_inv: np.ndarray, pose: Bo
     return origin, dirs.reshape(-1, 3, 3)
 
 
-def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, keep: np.ndarray, near: np.ndarray,
-                     share: float, *, fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float,
-                     min_valid_share: float = 0.2) -> Pose:
-    """``metric_pose`` from the depth of the object's far axis strip (:func:`_patches`), back-projected into the
-    board frame (N, 3), of which ``keep`` measures the object and ``near`` lies in the usual strip: the box's rays
-    (:func:`_axis_rays`) met at the part's height, its middle moved along the axis to where the part's ends in
-    the depth put it (:func:`middle_offset`)."""
+def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, keep: np.ndarray, share: float, *,
+                     fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float,
+                     points_past: Callable[[], np.ndarray], min_valid_share: float = 0.2) -> Pose:
+    """``metric_pose`` from the depth of the object's axis strip (:func:`_patches`), back-projected into the
+    board frame (N, 3), of which ``keep`` measures the object: the box's rays (:func:`_axis_rays`) met at the
+    part's height, its middle moved along the axis to where the part's ends in the depth put it
+    (:func:`middle_offset`, with the depth past the strip from ``points_past`` where it needs it)."""
     centre_dir, end_dirs = rays[:1], rays[1:]
     low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
     slope = 0.0
@@ -480,8 +492,15 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2)
     if not low:
         s0 = float((middle[:2] - guess[:2]) @ axis)  # s is measured from guess
-        offset = middle_offset(s - s0, heights - (h + slope * s), part_thickness_mm,
-                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm, near)
+        top, tilt = h, slope
+
+        def past() -> tuple[np.ndarray, np.ndarray]:
+            points = points_past()
+            s_past = (points[:, :2] - guess[:2]) @ axis
+            return s_past - s0, -points[:, 2] - (top + tilt * s_past)
+
+        offset = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
+                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm, past)
         if offset is not None:
             middle = middle + offset * np.array([axis[0], axis[1], 0.0])
             h += slope * offset
@@ -532,9 +551,10 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
         above = [m for m in highest_first(k, rough) if rough[others[k][m]] is not None
                  and (rough[k] is None or rough[others[k][m]] > rough[k] + part_thickness_mm / 2)]
         keep, share = p.select(above)
-        poses.append(_pose_from_depth(origin, rays[k], pts, keep, p.near[p.valid], share,
+        poses.append(_pose_from_depth(origin, rays[k], pts, keep, share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,
-                                      part_length_mm=part_length_mm))
+                                      part_length_mm=part_length_mm,
+                                      points_past=partial(_points_past_strip, depth_mm, boxes[k], H_inv, K_inv, pose)))
     return poses
 
 

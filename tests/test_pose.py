@@ -239,7 +239,8 @@ def test_the_other_end_is_looked_for_a_part_length_from_the_end_seen() -> None:
     past the strip the box's middle stays."""
     s, dh = _profile((-80.0, 50.0), (-15.0, -15.0))
     near = np.abs(s) <= 0.6 * 134.0
-    assert middle_offset(s, dh, 15.0, 134.0, 130.0, near) == pytest.approx(-15.0, abs=0.5)
+    past = (s[~near], dh[~near])
+    assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0, lambda: past) == pytest.approx(-15.0, abs=0.5)
     assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0) is None
 
 
