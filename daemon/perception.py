@@ -138,7 +138,7 @@ class Perception:
         assert view.pose is not None
         out = boxes.copy()
         out[measured, :2] = middles_in_roi([p for p, m in zip(poses, measured, strict=True) if m], view.H, K,
-                                           view.pose, self.part_thickness_mm)
+                                           view.pose, self.part_thickness_mm, self.part_length_mm)
         return out
 
     def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:

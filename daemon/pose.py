@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import numpy as np
 
@@ -84,6 +85,8 @@ class Pose:
     valid_depth_share: float
     low_confidence: bool
     """True when the depth over the object was missing and h comes from the floor plane + part height."""
+    tilt_deg: float = 0.0
+    """How steeply the part's axis rises along the yaw's direction (cos yaw, sin yaw); 0 where not measured."""
 
 
 def _homogeneous(pts: np.ndarray) -> np.ndarray:
@@ -311,9 +314,17 @@ def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
     return float(s[on[-1]]) if len(on) else 0.0
 
 
+class Middle(NamedTuple):
+    """Where :func:`middle_offset` puts a part's middle: its offset along the axis (mm) and the signs (+1 at
+    s > 0, −1 at s < 0) of the part's ends seen in the depth that placed it (none: its extent did)."""
+
+    offset: float
+    ends: tuple[int, ...]
+
+
 def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_length_mm: float,
                   part_length_mm: float = 0.0,
-                  past: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None) -> float | None:
+                  past: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None) -> Middle | None:
     """Axis offset of the part's middle from s = 0 (the box's middle) from the depth samples along it (as in
     :func:`find_end`), or None to keep the box's middle.
 
@@ -338,11 +349,15 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     plus = find_end(s_mm, dh_mm, thickness_mm, box_length_mm / 2)
     minus = find_end(-s_mm, dh_mm, thickness_mm, box_length_mm / 2)
     if plus is not None and minus is not None:
-        return 0.5 * (plus - minus) if abs(plus + minus - box_length_mm) <= END_LENGTH_TOLERANCE_MM else None
+        if abs(plus + minus - box_length_mm) > END_LENGTH_TOLERANCE_MM:
+            return None
+        return Middle(0.5 * (plus - minus), (1, -1))
     offset = _offset_without_both_ends(s_mm, dh_mm, plus, minus, thickness_mm, box_length_mm, length)
-    if offset is not None or (plus is None and minus is None):
-        return offset
-    seen, sign = (plus, 1.0) if plus is not None else (minus, -1.0)
+    seen, sign = (plus, 1) if plus is not None else (minus, -1)
+    if offset is not None:
+        return Middle(offset, () if seen is None else (sign,))
+    if seen is None:
+        return None
     if length <= seen:
         return None
     if past is not None:
@@ -351,7 +366,21 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     other = find_end(-sign * s_mm, dh_mm, thickness_mm, length - seen)
     if other is None or abs(seen + other - length) > END_LENGTH_TOLERANCE_MM:
         return None
-    return sign * 0.5 * (seen - other)
+    return Middle(sign * 0.5 * (seen - other), (1, -1))
+
+
+def pick_point_shift(slope: float, ends: Sequence[int], thickness_mm: float) -> float:
+    """How far along the axis (mm, s as for :func:`middle_offset`) the pick point, the middle of the part's top,
+    lies from the middle placed, for a part whose top rises by ``slope`` along s.
+
+    Tilted by t, the top's middle lies ``thickness_mm / 2 · sin t`` from the axis's middle towards the lower
+    end. A middle placed from the box (the silhouette's centre) or from the raised end is the axis's: that end's
+    face, turned up, is seen down to half a thickness below the top at the axis's end. One placed from the lower
+    end is already the top's: that face is turned down and the depth drops at its top rim. From both ends, half
+    (second validation set: position 1.43 → 1.33 mm, third 1.53 → 1.43 mm, with the part's length met level).
+    """
+    axis_share = float(np.mean([e * slope >= 0 for e in ends])) if len(ends) else 1.0
+    return -thickness_mm / 2 * slope / float(np.hypot(1.0, slope)) * axis_share
 
 
 def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float | None, minus: float | None,
@@ -377,13 +406,35 @@ def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float |
     return offset if lower <= MAX_LOWER_SHARE * np.count_nonzero(between) else None
 
 
-def middles_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float
-                   ) -> np.ndarray:
-    """Where each pose's middle, ``part_thickness_mm / 2`` below its top, is seen in the ROI (N, 2 px): the
-    inverse of the box centre's ray (:func:`metric_pose`), so a box moved there lies where the depth put its part."""
+def middles_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,
+                   part_length_mm: float = 0.0) -> np.ndarray:
+    """Where each pose's box is centred in the ROI (N, 2 px), so that a box moved there lies where the depth put
+    its part: the image of the axis's middle, the inverse of the box centre's ray (:func:`metric_pose`; a tilted
+    part's axis lies up the slope from its pick point, :func:`pick_point_shift`). With ``part_length_mm``, moved
+    along the box to the middle of the part's seen extent, as a label encloses it: of a tilted part the nearer,
+    raised end looks longer (second validation set: AP at ArIoU 0.9 0.671 → 0.675, third 0.622 → 0.628)."""
     p = np.array([q.position_mm for q in poses], dtype=np.float64).reshape(-1, 3)
-    board = np.column_stack([p[:, :2], part_thickness_mm / 2 - p[:, 2]])  # z into the table
-    image = (board @ pose.R.T + pose.t) @ K.T
+    tilt, yaw = np.deg2rad([[q.tilt_deg, q.yaw_deg] for q in poses]).reshape(-1, 2).T
+    along = np.column_stack([np.cos(yaw), np.sin(yaw)])
+    half = part_thickness_mm / 2
+    axis = np.column_stack([np.cos(tilt)[:, None] * along, -np.sin(tilt)])  # board frame, z into the table
+    normal = np.column_stack([-np.sin(tilt)[:, None] * along, -np.cos(tilt)])  # up from the axis to the top
+    middle = np.column_stack([p[:, :2], -p[:, 2]]) - half * normal
+    centre = _board_to_roi(middle, H, K, pose)
+    if part_length_mm <= 0 or not len(p):
+        return centre
+    rims = np.stack([middle + e * part_length_mm / 2 * axis + r * half * normal
+                     for e in (1.0, -1.0) for r in (1.0, -1.0)], axis=1)  # (N, 4, 3): top and bottom of both ends
+    q = _board_to_roi(rims.reshape(-1, 3), H, K, pose).reshape(-1, 4, 2)
+    d = q[:, :2].mean(axis=1) - q[:, 2:].mean(axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    seen = np.einsum("nkd,nd->nk", q, d)
+    return centre + d * (0.5 * (seen.max(axis=1) + seen.min(axis=1)) - np.einsum("nd,nd->n", centre, d))[:, None]
+
+
+def _board_to_roi(points: np.ndarray, H: np.ndarray, K: np.ndarray, pose: BoardPose) -> np.ndarray:
+    """Board-frame points (N, 3, z into the table) → ROI pixels (N, 2)."""
+    image = (points @ pose.R.T + pose.t) @ K.T
     roi = _homogeneous(image[:, :2] / image[:, 2:3]) @ H.T
     return roi[:, :2] / roi[:, 2:3]
 
@@ -404,6 +455,12 @@ def _on_height(origin: np.ndarray, dirs: np.ndarray, h_mm: float | np.ndarray) -
 def _unit_xy(v: np.ndarray) -> np.ndarray:
     """The board-plane direction of a vector, unit length."""
     return v[:2] / max(float(np.linalg.norm(v[:2])), 1e-9)
+
+
+def _direction(yaw_deg: float) -> np.ndarray:
+    """The board-plane unit vector of a yaw."""
+    y = np.deg2rad(yaw_deg)
+    return np.array([np.cos(y), np.sin(y)])
 
 
 def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -499,15 +556,20 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
             s_past = (points[:, :2] - guess[:2]) @ axis
             return s_past - s0, -points[:, 2] - (top + tilt * s_past)
 
-        offset = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
-                               float(np.linalg.norm((ends[1] - ends[0])[:2])), part_length_mm, past)
-        if offset is not None:
-            middle = middle + offset * np.array([axis[0], axis[1], 0.0])
-            h += slope * offset
+        placed = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
+                               float(np.linalg.norm((ends[1] - ends[0])[:2])),
+                               part_length_mm / float(np.hypot(1.0, slope)), past)  # its length, met level
+        offset = (0.0 if placed is None else placed.offset) + pick_point_shift(
+            slope, () if placed is None else placed.ends, part_thickness_mm)
+        middle = middle + offset * np.array([axis[0], axis[1], 0.0])  # along the top: the pick point
+        h += slope * offset
     if slope:  # a tilted part: each end's ray met at that end's own height, or the yaw takes the parallax
         along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])
         ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2 + slope * along)
-    return Pose((float(middle[0]), float(middle[1]), float(h)), _yaw_deg(ends[0], ends[1]), share, low)
+    yaw = _yaw_deg(ends[0], ends[1])
+    rising = 1.0 if slope == 0.0 else float(np.sign(axis @ _direction(yaw)))
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low,
+                float(np.degrees(np.arctan(slope))) * rising)
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from daemon.board import Board
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
 from daemon.pose import (
     camera_height_mm,
@@ -19,10 +21,16 @@ from daemon.pose import (
     middles_in_roi,
     outlines_px,
     paper_pose,
+    pick_point_shift,
     reach,
 )
 from daemon.recording import Recording
 from tools.synth.generate import generate
+from tools.synth.groundtruth import ground_truth
+from tools.synth.presets import PRESETS
+from tools.synth.render import render
+from tools.synth.scene import sample_scene
+from tools.synth.sensor import color_image, depth_image
 
 K = np.array([[380.0, 0, 320.0], [0, 380.0, 240.0], [0, 0, 1]])
 
@@ -127,6 +135,42 @@ def test_a_poses_middle_is_seen_at_its_box_centre_in_the_roi() -> None:
     assert np.linalg.norm(nearer - 150.0) > np.linalg.norm(rbox[:2] - 150.0)
 
 
+@pytest.mark.parametrize("tilt_deg", [-18.0, 18.0])
+def test_a_tilted_pen_is_picked_at_the_middle_of_its_top_and_boxed_where_its_label_lies(tilt_deg: float) -> None:
+    """A generated pen tilted 18° in the open, 60 mm above the bin floor (both ends in the depth), boxed by its
+    label: its pose is the middle of its top, which lies a thickness's sin 18° share from the axis's middle
+    towards the lower end (the axis's middle is 1.0 mm off), and its box centred on the pose is back on the
+    label (the axis middle's image: 1.4–2.2 px off), though the raised end looks longer."""
+    scene = sample_scene(np.random.default_rng([31, 0]), PRESETS["paper"], Board())
+    along, up = scene.bin.frame[:, 0], scene.bin.frame[:, 2]
+    turn = cv2.Rodrigues(np.cross(up, along) * np.radians(-tilt_deg))[0]
+    pen = replace(scene.pens[0], R=turn @ np.column_stack([along, np.cross(up, along), up]),
+                  centre=scene.bin.floor_origin + 60.0 * up)
+    scene = replace(scene, pens=[pen])
+    r = render(scene)
+    rng = np.random.default_rng(5)
+    color, depth = color_image(rng, scene, r), depth_image(rng, scene, r)
+    label = ground_truth(scene, r, 300)[0]
+    view = locate_roi(MarkerDetector(scene.board), color, scene.camera.K, None, 300)
+    p = metric_poses(np.array([label.rbox]), np.linalg.inv(view.H), depth, scene.camera.K, view.pose,
+                     fallback_height_mm=20.0, part_thickness_mm=15.0, part_length_mm=130.0)[0]
+    assert np.linalg.norm(np.subtract(p.position_mm, label.position_mm)) < 0.6
+    assert abs(abs(p.tilt_deg) - 18.0) < 3.0
+    centre = middles_in_roi([p], view.H, scene.camera.K, view.pose, 15.0, 130.0)[0]
+    assert np.linalg.norm(centre - label.rbox[:2]) < 0.5
+
+
+def test_the_pick_point_of_a_tilted_part_lies_towards_its_lower_end() -> None:
+    """Rising 1 in 2 along s (sin t = 0.447), 15 mm thick: 3.35 mm towards s < 0 from the axis's middle (placed by
+    the box, or the raised end at s > 0), none from the top's (placed by the lower end), half from both ends."""
+    assert pick_point_shift(0.5, (), 15.0) == pytest.approx(-7.5 * 0.5 / np.hypot(1.0, 0.5))
+    assert pick_point_shift(0.5, (1,), 15.0) == pick_point_shift(0.5, (), 15.0)
+    assert pick_point_shift(0.5, (-1,), 15.0) == 0.0
+    assert pick_point_shift(0.5, (1, -1), 15.0) == pytest.approx(0.5 * pick_point_shift(0.5, (), 15.0))
+    assert pick_point_shift(-0.5, (1,), 15.0) == 0.0  # falling along s: the end at s > 0 is the lower one
+    assert pick_point_shift(0.0, (), 15.0) == 0.0
+
+
 def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
     pose = _straight_down()
     H = _roi_homography(pose)
@@ -216,9 +260,9 @@ def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int =
 
 def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
     s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))  # lying on the table: 15 mm steps at both ends
-    assert middle_offset(s, dh, 15.0, 140.0) == pytest.approx(4.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 140.0) == (pytest.approx(4.0, abs=0.5), (1, -1))
     s, dh = _profile((-63.0, 71.0), (-15.0, -10.0))  # one end over a lower pen
-    assert middle_offset(s, dh, 15.0, 134.0, 130.0) == pytest.approx(4.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 134.0, 130.0) == (pytest.approx(4.0, abs=0.5), (1, -1))
 
 
 def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() -> None:
@@ -226,8 +270,8 @@ def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() 
     a hidden end) sits at 0. The middle is 65 mm from the end seen, or half the box's length without a part
     length."""
     s, dh = _profile((-55.0, 75.0), (-15.0, -15.0), over=((45.0, 100.0),))
-    assert middle_offset(s, dh, 15.0, 124.0, 130.0) == pytest.approx(10.0, abs=0.5)
-    assert middle_offset(s, dh, 15.0, 124.0) == pytest.approx(7.0, abs=0.5)
+    assert middle_offset(s, dh, 15.0, 124.0, 130.0) == (pytest.approx(10.0, abs=0.5), (-1,))
+    assert middle_offset(s, dh, 15.0, 124.0) == (pytest.approx(7.0, abs=0.5), (-1,))
     gap = (s > -10.0) & (s < 10.0)
     dh[gap] -= 15.0  # lower depth inside: the "top" was another part's, lying across this one
     assert middle_offset(s, dh, 15.0, 124.0, 130.0) is None
@@ -240,7 +284,8 @@ def test_the_other_end_is_looked_for_a_part_length_from_the_end_seen() -> None:
     s, dh = _profile((-80.0, 50.0), (-15.0, -15.0))
     near = np.abs(s) <= 0.6 * 134.0
     past = (s[~near], dh[~near])
-    assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0, lambda: past) == pytest.approx(-15.0, abs=0.5)
+    assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0, lambda: past) == (pytest.approx(-15.0, abs=0.5),
+                                                                                 (1, -1))
     assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0) is None
 
 
@@ -249,8 +294,8 @@ def test_a_part_hidden_at_both_ends_covers_all_of_its_own_depth() -> None:
     65 mm of both, so it moves to 10 mm (its true middle, 20 mm, cannot be told); a box whose middle fits the
     depth stays."""
     s, dh = _profile((-45.0, 85.0), (-15.0, -15.0), over=((-100.0, -35.0), (75.0, 100.0)))
-    assert middle_offset(s, dh, 15.0, 130.0, 130.0) == pytest.approx(10.0, abs=0.5)
-    assert middle_offset(s - 15.0, dh, 15.0, 130.0, 130.0) == 0.0
+    assert middle_offset(s, dh, 15.0, 130.0, 130.0) == (pytest.approx(10.0, abs=0.5), ())
+    assert middle_offset(s - 15.0, dh, 15.0, 130.0, 130.0) == (0.0, ())
 
 
 def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> None:
@@ -271,8 +316,8 @@ def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
     s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))
     behind = s < 0
     assert reach(s[behind], dh[behind], 15.0) == 0.0
-    offset = middle_offset(s[behind], dh[behind], 15.0, 134.0, 130.0)
-    assert offset is None or abs(offset) < 70.0
+    placed = middle_offset(s[behind], dh[behind], 15.0, 134.0, 130.0)
+    assert placed is None or abs(placed.offset) < 70.0
 
 
 def test_an_end_whose_shadow_outlasts_the_search_window_is_still_seen() -> None:
@@ -297,8 +342,8 @@ def test_the_box_middle_stays_where_the_depth_cannot_place_the_part(ends: tuple[
                                                                      beyond: tuple[float, float], length: float,
                                                                      why: str) -> None:
     s, dh = _profile(ends, beyond)
-    offset = middle_offset(s, dh, 0.0 if why == "no thickness known" else 15.0, length)
-    assert offset is None or offset == 0.0, why
+    placed = middle_offset(s, dh, 0.0 if why == "no thickness known" else 15.0, length)
+    assert placed is None or placed.offset == 0.0, why
 
 
 def test_a_box_off_along_the_part_is_moved_to_the_part_ends_seen_in_depth() -> None:
