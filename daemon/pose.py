@@ -29,7 +29,10 @@ LINE_BINS, LINE_BAND_MM = 5, 3.0
 """The height fit's stretches along the axis and its inlier band (:func:`fit_height_along_axis`; second
 validation set: height error 0.75 → 0.60 mm, position 1.85 → 1.74 mm; 6 or 8 stretches no better)."""
 LINE_CLEAN_SHARE = 0.9
-"""A first line with this share of the samples within the band is kept as it is (most parts: cheap)."""
+"""A first line with this share of the samples within the band is kept as it is (most parts: cheap); so is a
+candidate line with it against a lower one (a tilted part whose middle another covers, its lower end's samples
+on a flat line: third validation set 1.43 → 1.41 mm, matches more than 10 mm off 17 → 15; second 1.333 → 1.330
+mm)."""
 LINE_SCORED_SAMPLES = 128
 """About how many samples count each candidate line's inliers."""
 OWN_LINE_SHARE, OWN_LINE_GAP_MM = 0.35, 5.0
@@ -218,7 +221,8 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     with ``OWN_LINE_SHARE`` of them where it lies ``OWN_LINE_GAP_MM`` lower, and is refitted to those. The depth
     over a part that does not belong to it is that of parts lying on it, higher, even where they cover most of it;
     the lowest well-supported line is the part. (The first line alone was pulled by a pen across a steeply tilted
-    one: 15 mm too high.)
+    one: 15 mm too high.) A best line with ``LINE_CLEAN_SHARE`` of the samples leaves nothing else in the strip:
+    it is the part, also where a flat line through its lower end's samples is well supported too.
     """
     med = median(h_mm)
     mad = median(np.abs(h_mm - med))
@@ -247,7 +251,8 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     support = np.count_nonzero(scored, axis=1)
     best = int(np.argmax(support))
     own = np.flatnonzero(support >= OWN_LINE_SHARE * scored.shape[1])
-    if len(own) and heights[best] - heights[low := int(own[np.argmin(heights[own])])] >= OWN_LINE_GAP_MM:
+    if support[best] < LINE_CLEAN_SHARE * scored.shape[1] and len(own) and \
+            heights[best] - heights[low := int(own[np.argmin(heights[own])])] >= OWN_LINE_GAP_MM:
         best = low
     on = np.abs(h - heights[best] - slopes[best] * s) <= LINE_BAND_MM
     if not on.any():

@@ -235,6 +235,16 @@ def test_height_fit_keeps_a_tilted_part_against_a_flatter_line_a_little_below_it
     assert h0 == pytest.approx(150.0, abs=1.0) and slope == pytest.approx(-0.2, abs=0.03)
 
 
+def test_height_fit_keeps_a_tilted_part_whose_middle_another_covers() -> None:
+    """A part tilted 15° seen only at its two ends, its middle under a sure box: the flat line through its lower
+    end's samples has over a third of them and lies 12 mm lower, but the tilted line explains them all."""
+    rng = np.random.default_rng(6)
+    s = np.r_[rng.uniform(-60.0, -45.0, 50), rng.uniform(40.0, 55.0, 45)]
+    h = 100.0 + 0.27 * s + rng.normal(0.0, 0.5, len(s))
+    h0, slope = fit_height_along_axis(s, h)
+    assert h0 == pytest.approx(100.0, abs=1.0) and slope == pytest.approx(0.27, abs=0.03)
+
+
 def test_height_fit_ignores_a_little_lower_depth_in_the_strip() -> None:
     """15 % of the strip seeing the floor past a part's end (a box a little long): the part's top stays."""
     rng = np.random.default_rng(3)
