@@ -41,7 +41,8 @@ it lies at least ``OWN_LINE_GAP_MM`` below the best-supported line: what else li
 validation set: matches > 15 mm 14 → 10, position 1.63 → 1.61 mm; second: 6 → 3, 1.58 → 1.50 mm; 0.25, 0.3, 0.4
 or 0.45 no better on either; the most inliers, before). The gap keeps a tilted part's own line against a flatter
 one that crosses it (with the far-end search: second set 1.44 → 1.43 mm, third 1.54 → 1.53 mm; 0, 3, 4, 6, 7.5
-or 10 mm no better on both)."""
+or 10 mm no better on both). A lower line that climbs above the best one at its own samples bridges two parts'
+depths and is not the part's (third set 1.41 → 1.39 mm, matches > 10 mm 15 → 13; second 1.330 → 1.329 mm)."""
 _BIN_PAIRS = np.triu_indices(LINE_BINS, 1)
 PART_THICKNESS_MM = 15.0
 """Default part thickness when lying: the shipped model's pens (highlighters about 15 mm high)."""
@@ -222,7 +223,9 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     over a part that does not belong to it is that of parts lying on it, higher, even where they cover most of it;
     the lowest well-supported line is the part. (The first line alone was pulled by a pen across a steeply tilted
     one: 15 mm too high.) A best line with ``LINE_CLEAN_SHARE`` of the samples leaves nothing else in the strip:
-    it is the part, also where a flat line through its lower end's samples is well supported too.
+    it is the part, also where a flat line through its lower end's samples is well supported too. A lower line
+    that climbs above the best one at some of its own samples is none: it bridges this part's depth and a higher
+    part's, where a part lying on this one lies above it wherever both are.
     """
     med = median(h_mm)
     mad = median(np.abs(h_mm - med))
@@ -250,10 +253,12 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray) -> tuple[float, fl
     scored = np.abs(h[::step] - heights[:, None] - slopes[:, None] * s[::step]) <= LINE_BAND_MM
     support = np.count_nonzero(scored, axis=1)
     best = int(np.argmax(support))
-    own = np.flatnonzero(support >= OWN_LINE_SHARE * scored.shape[1])
-    if support[best] < LINE_CLEAN_SHARE * scored.shape[1] and len(own) and \
-            heights[best] - heights[low := int(own[np.argmin(heights[own])])] >= OWN_LINE_GAP_MM:
-        best = low
+    if support[best] < LINE_CLEAN_SHARE * scored.shape[1]:
+        over_best = (heights - heights[best])[:, None] + (slopes - slopes[best])[:, None] * s[::step] > LINE_BAND_MM
+        own = np.flatnonzero((support >= OWN_LINE_SHARE * scored.shape[1])
+                             & (heights[best] - heights >= OWN_LINE_GAP_MM) & ~(scored & over_best).any(axis=1))
+        if len(own):
+            best = int(own[np.argmin(heights[own])])
     on = np.abs(h - heights[best] - slopes[best] * s) <= LINE_BAND_MM
     if not on.any():
         return med, 0.0

@@ -245,6 +245,17 @@ def test_height_fit_keeps_a_tilted_part_whose_middle_another_covers() -> None:
     assert h0 == pytest.approx(100.0, abs=1.0) and slope == pytest.approx(0.27, abs=0.03)
 
 
+def test_height_fit_takes_no_line_that_bridges_a_part_and_a_higher_one() -> None:
+    """A flat part seen from −25 to 33 mm, a part 18 mm higher lying across its strip from 41 mm on: a steep line
+    through the flat part's samples near 20 mm and the higher part's has over a third of them and lies lower at
+    the box's middle, but it climbs above the flat line there: the part is the flat line."""
+    rng = np.random.default_rng(2)
+    s = np.r_[rng.uniform(-25.0, 33.0, 190), rng.uniform(41.0, 55.0, 53)]
+    h = np.where(s < 35.0, 52.5, 70.5) + rng.normal(0.0, 0.5, len(s))
+    h0, slope = fit_height_along_axis(s, h)
+    assert h0 == pytest.approx(52.5, abs=0.5) and slope == pytest.approx(0.0, abs=0.02)
+
+
 def test_height_fit_ignores_a_little_lower_depth_in_the_strip() -> None:
     """15 % of the strip seeing the floor past a part's end (a box a little long): the part's top stays."""
     rng = np.random.default_rng(3)
