@@ -8,6 +8,7 @@ at the box centre; kept to reproduce the reference method.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -389,8 +390,8 @@ def pick_point_shift(slope: float, ends: Sequence[int], thickness_mm: float) -> 
     end is already the top's: that face is turned down and the depth drops at its top rim. From both ends, half
     (second validation set: position 1.43 → 1.33 mm, third 1.53 → 1.43 mm, with the part's length met level).
     """
-    axis_share = float(np.mean([e * slope >= 0 for e in ends])) if len(ends) else 1.0
-    return -thickness_mm / 2 * slope / float(np.hypot(1.0, slope)) * axis_share
+    axis_share = sum(e * slope >= 0 for e in ends) / len(ends) if len(ends) else 1.0
+    return -thickness_mm / 2 * slope / math.hypot(1.0, slope) * axis_share
 
 
 def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float | None, minus: float | None,
@@ -465,12 +466,6 @@ def _on_height(origin: np.ndarray, dirs: np.ndarray, h_mm: float | np.ndarray) -
 def _unit_xy(v: np.ndarray) -> np.ndarray:
     """The board-plane direction of a vector, unit length."""
     return v[:2] / max(float(np.linalg.norm(v[:2])), 1e-9)
-
-
-def _direction(yaw_deg: float) -> np.ndarray:
-    """The board-plane unit vector of a yaw."""
-    y = np.deg2rad(yaw_deg)
-    return np.array([np.cos(y), np.sin(y)])
 
 
 def _yaw_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -568,7 +563,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
 
         placed = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
                                float(np.linalg.norm((ends[1] - ends[0])[:2])),
-                               part_length_mm / float(np.hypot(1.0, slope)), past)  # its length, met level
+                               part_length_mm / math.hypot(1.0, slope), past)  # its length, met level
         offset = (0.0 if placed is None else placed.offset) + pick_point_shift(
             slope, () if placed is None else placed.ends, part_thickness_mm)
         middle = middle + offset * np.array([axis[0], axis[1], 0.0])  # along the top: the pick point
@@ -577,9 +572,11 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         along = (ends - middle)[:, :2] @ _unit_xy(ends[1] - ends[0])
         ends = _on_height(origin, end_dirs, h - part_thickness_mm / 2 + slope * along)
     yaw = _yaw_deg(ends[0], ends[1])
-    rising = 1.0 if slope == 0.0 else float(np.sign(axis @ _direction(yaw)))
-    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low,
-                float(np.degrees(np.arctan(slope))) * rising)
+    rise = 0.0
+    if slope:  # rising along the axis the depth was fitted on: along the yaw's direction, or against it
+        y = math.radians(yaw)
+        rise = math.copysign(math.degrees(math.atan(slope)), slope * (axis[0] * math.cos(y) + axis[1] * math.sin(y)))
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise)
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
