@@ -27,9 +27,9 @@ from daemon.pose import (
     PART_LENGTH_MM,
     PART_THICKNESS_MM,
     Pose,
+    boxes_in_roi,
     camera_height_mm,
     metric_poses,
-    middles_in_roi,
     outlines_px,
     paper_pose,
 )
@@ -131,14 +131,19 @@ class Perception:
         depth place it along its axis to about a millimetre, the network's box to ~1.4 px (2.6 mm). Over a stack
         the network's box lies between the upper part and the one under it; centred, it is the upper part's,
         as its pose already was (second validation set: pens never matched at ArIoU 0.5 1 → 0, AP11 at 0.9
-        0.555 → 0.652)."""
-        measured = np.array([not p.low_confidence for p in poses], bool)
-        if not measured.any():
+        0.555 → 0.652). Where both ends were seen, the box also takes the part's measured length: the network's
+        length is its box's least accurate side (2.2 px off on the second validation set; AP11 at 0.9 0.675 →
+        0.782 there, third 0.628 → 0.750)."""
+        measured = np.flatnonzero([not p.low_confidence for p in poses])
+        if not len(measured):
             return boxes
         assert view.pose is not None
         out = boxes.copy()
-        out[measured, :2] = middles_in_roi([p for p, m in zip(poses, measured, strict=True) if m], view.H, K,
-                                           view.pose, self.part_thickness_mm, self.part_length_mm)
+        seen = boxes_in_roi([poses[k] for k in measured], view.H, K, view.pose, self.part_thickness_mm,
+                            self.part_length_mm)
+        out[measured, :2] = seen[:, :2]
+        own = np.array([poses[k].length_mm > 0 for k in measured], bool)
+        out[measured[own], 2] = seen[own, 2]
         return out
 
     def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:

@@ -92,6 +92,8 @@ class Pose:
     """True when the depth over the object was missing and h comes from the floor plane + part height."""
     tilt_deg: float = 0.0
     """How steeply the part's axis rises along the yaw's direction (cos yaw, sin yaw); 0 where not measured."""
+    length_mm: float = 0.0
+    """The part's length between its two ends seen in the depth; 0 where they were not both seen."""
 
 
 def _homogeneous(pts: np.ndarray) -> np.ndarray:
@@ -331,6 +333,8 @@ class Middle(NamedTuple):
 
     offset: float
     ends: tuple[int, ...]
+    span: float = 0.0
+    """How far apart (mm, along s) the two ends seen lie; 0 unless both placed the middle."""
 
 
 def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_length_mm: float,
@@ -362,7 +366,7 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     if plus is not None and minus is not None:
         if abs(plus + minus - box_length_mm) > END_LENGTH_TOLERANCE_MM:
             return None
-        return Middle(0.5 * (plus - minus), (1, -1))
+        return Middle(0.5 * (plus - minus), (1, -1), plus + minus)
     offset = _offset_without_both_ends(s_mm, dh_mm, plus, minus, thickness_mm, box_length_mm, length)
     seen, sign = (plus, 1) if plus is not None else (minus, -1)
     if offset is not None:
@@ -377,7 +381,7 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     other = find_end(-sign * s_mm, dh_mm, thickness_mm, length - seen)
     if other is None or abs(seen + other - length) > END_LENGTH_TOLERANCE_MM:
         return None
-    return Middle(sign * 0.5 * (seen - other), (1, -1))
+    return Middle(sign * 0.5 * (seen - other), (1, -1), seen + other)
 
 
 def pick_point_shift(slope: float, ends: Sequence[int], thickness_mm: float) -> float:
@@ -417,30 +421,41 @@ def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float |
     return offset if lower <= MAX_LOWER_SHARE * np.count_nonzero(between) else None
 
 
-def middles_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,
-                   part_length_mm: float = 0.0) -> np.ndarray:
-    """Where each pose's box is centred in the ROI (N, 2 px), so that a box moved there lies where the depth put
-    its part: the image of the axis's middle, the inverse of the box centre's ray (:func:`metric_pose`; a tilted
-    part's axis lies up the slope from its pick point, :func:`pick_point_shift`). With ``part_length_mm``, moved
-    along the box to the middle of the part's seen extent, as a label encloses it: of a tilted part the nearer,
-    raised end looks longer (second validation set: AP at ArIoU 0.9 0.671 → 0.675, third 0.622 → 0.628)."""
+def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,
+                 part_length_mm: float = 0.0) -> np.ndarray:
+    """Centre and length (N, 3: cx, cy, length px) of the box each pose's part has in the ROI, so that a box moved
+    there lies where the depth put its part.
+
+    The centre is the image of the axis's middle, the inverse of the box centre's ray (:func:`metric_pose`; a
+    tilted part's axis lies up the slope from its pick point, :func:`pick_point_shift`). Given the part's length,
+    its measured one (``Pose.length_mm``) or else ``part_length_mm``, the centre moves along the box to the middle
+    of the part's seen extent, as a label encloses it: of a tilted part the nearer, raised end looks longer (second
+    validation set: AP at ArIoU 0.9 0.671 → 0.675, third 0.622 → 0.628); the length is that extent's (0 where no
+    length is given).
+    """
     p = np.array([q.position_mm for q in poses], dtype=np.float64).reshape(-1, 3)
-    tilt, yaw = np.deg2rad([[q.tilt_deg, q.yaw_deg] for q in poses]).reshape(-1, 2).T
+    tilt, yaw, length = np.array([[math.radians(q.tilt_deg), math.radians(q.yaw_deg), q.length_mm or part_length_mm]
+                                  for q in poses]).reshape(-1, 3).T
     along = np.column_stack([np.cos(yaw), np.sin(yaw)])
     half = part_thickness_mm / 2
     axis = np.column_stack([np.cos(tilt)[:, None] * along, -np.sin(tilt)])  # board frame, z into the table
     normal = np.column_stack([-np.sin(tilt)[:, None] * along, -np.cos(tilt)])  # up from the axis to the top
     middle = np.column_stack([p[:, :2], -p[:, 2]]) - half * normal
-    centre = _board_to_roi(middle, H, K, pose)
-    if part_length_mm <= 0 or not len(p):
-        return centre
-    rims = np.stack([middle + e * part_length_mm / 2 * axis + r * half * normal
-                     for e in (1.0, -1.0) for r in (1.0, -1.0)], axis=1)  # (N, 4, 3): top and bottom of both ends
+    out = np.zeros((len(p), 3))
+    out[:, :2] = _board_to_roi(middle, H, K, pose)
+    has = np.flatnonzero(length > 0)
+    if not len(has):
+        return out
+    rims = np.stack([middle[has] + e * length[has, None] / 2 * axis[has] + r * half * normal[has]
+                     for e in (1.0, -1.0) for r in (1.0, -1.0)], axis=1)  # (M, 4, 3): top and bottom of both ends
     q = _board_to_roi(rims.reshape(-1, 3), H, K, pose).reshape(-1, 4, 2)
     d = q[:, :2].mean(axis=1) - q[:, 2:].mean(axis=1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     seen = np.einsum("nkd,nd->nk", q, d)
-    return centre + d * (0.5 * (seen.max(axis=1) + seen.min(axis=1)) - np.einsum("nd,nd->n", centre, d))[:, None]
+    lo, hi = seen.min(axis=1), seen.max(axis=1)
+    out[has, :2] += d * (0.5 * (lo + hi) - np.einsum("nd,nd->n", out[has, :2], d))[:, None]
+    out[has, 2] = hi - lo
+    return out
 
 
 def _board_to_roi(points: np.ndarray, H: np.ndarray, K: np.ndarray, pose: BoardPose) -> np.ndarray:
@@ -540,7 +555,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     (:func:`middle_offset`, with the depth past the strip from ``points_past`` where it needs it)."""
     centre_dir, end_dirs = rays[:1], rays[1:]
     low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
-    slope = 0.0
+    slope = length = 0.0
     if low:
         h = fallback_height_mm
     else:
@@ -564,6 +579,8 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         placed = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
                                float(np.linalg.norm((ends[1] - ends[0])[:2])),
                                part_length_mm / math.hypot(1.0, slope), past)  # its length, met level
+        if placed is not None and placed.span:  # the raised end seen at the axis's end, the lower at its top rim
+            length = placed.span * math.hypot(1.0, slope) - part_thickness_mm / 2 * abs(slope)
         offset = (0.0 if placed is None else placed.offset) + pick_point_shift(
             slope, () if placed is None else placed.ends, part_thickness_mm)
         middle = middle + offset * np.array([axis[0], axis[1], 0.0])  # along the top: the pick point
@@ -576,7 +593,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     if slope:  # rising along the axis the depth was fitted on: along the yaw's direction, or against it
         y = math.radians(yaw)
         rise = math.copysign(math.degrees(math.atan(slope)), slope * (axis[0] * math.cos(y) + axis[1] * math.sin(y)))
-    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise)
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise, length)
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,

@@ -12,13 +12,13 @@ import pytest
 from daemon.board import Board
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
 from daemon.pose import (
+    boxes_in_roi,
     camera_height_mm,
     find_end,
     fit_height_along_axis,
     metric_pose,
     metric_poses,
     middle_offset,
-    middles_in_roi,
     outlines_px,
     paper_pose,
     pick_point_shift,
@@ -123,15 +123,15 @@ def test_box_centre_is_the_middle_of_a_thick_part_seen_obliquely() -> None:
 
 
 def test_a_poses_middle_is_seen_at_its_box_centre_in_the_roi() -> None:
-    """``middles_in_roi`` inverts the centre ray: an oblique, thick part with no end in the depth to move it."""
+    """``boxes_in_roi`` inverts the centre ray: an oblique, thick part with no end in the depth to move it."""
     pose = _straight_down()
     H = _roi_homography(pose)
     rbox = np.array([60.0, 70.0, 70.0, 18.0, 20.0])
     p = metric_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 30.0), K, pose, fallback_height_mm=0.0,
                     part_thickness_mm=20.0)
-    assert middles_in_roi([p], H, K, pose, 20.0)[0] == pytest.approx(rbox[:2], abs=1e-6)
+    assert boxes_in_roi([p], H, K, pose, 20.0)[0, :2] == pytest.approx(rbox[:2], abs=1e-6)
     # a middle half a thickness lower would be seen nearer the camera's nadir (ROI centre 150, 150)
-    nearer = middles_in_roi([p], H, K, pose, 0.0)[0]
+    nearer = boxes_in_roi([p], H, K, pose, 0.0)[0, :2]
     assert np.linalg.norm(nearer - 150.0) > np.linalg.norm(rbox[:2] - 150.0)
 
 
@@ -140,7 +140,8 @@ def test_a_tilted_pen_is_picked_at_the_middle_of_its_top_and_boxed_where_its_lab
     """A generated pen tilted 18° in the open, 60 mm above the bin floor (both ends in the depth), boxed by its
     label: its pose is the middle of its top, which lies a thickness's sin 18° share from the axis's middle
     towards the lower end (the axis's middle is 1.0 mm off), and its box centred on the pose is back on the
-    label (the axis middle's image: 1.4–2.2 px off), though the raised end looks longer."""
+    label (the axis middle's image: 1.4–2.2 px off), though the raised end looks longer; its length, measured
+    between its ends, gives the box the label's length too."""
     scene = sample_scene(np.random.default_rng([31, 0]), PRESETS["paper"], Board())
     along, up = scene.bin.frame[:, 0], scene.bin.frame[:, 2]
     turn = cv2.Rodrigues(np.cross(up, along) * np.radians(-tilt_deg))[0]
@@ -156,8 +157,9 @@ def test_a_tilted_pen_is_picked_at_the_middle_of_its_top_and_boxed_where_its_lab
                      fallback_height_mm=20.0, part_thickness_mm=15.0, part_length_mm=130.0)[0]
     assert np.linalg.norm(np.subtract(p.position_mm, label.position_mm)) < 0.6
     assert abs(abs(p.tilt_deg) - 18.0) < 3.0
-    centre = middles_in_roi([p], view.H, scene.camera.K, view.pose, 15.0, 130.0)[0]
-    assert np.linalg.norm(centre - label.rbox[:2]) < 0.5
+    assert abs(p.length_mm - 2 * pen.half_length) < 2.5  # from its two ends in the depth
+    box = boxes_in_roi([p], view.H, scene.camera.K, view.pose, 15.0, 130.0)[0]
+    assert np.linalg.norm(box[:2] - label.rbox[:2]) < 0.5 and abs(box[2] - label.rbox[2]) < 1.5
 
 
 def test_the_pick_point_of_a_tilted_part_lies_towards_its_lower_end() -> None:
@@ -281,9 +283,9 @@ def _profile(ends: tuple[float, float], beyond: tuple[float, float], seed: int =
 
 def test_both_ends_in_the_depth_place_the_middle_between_them() -> None:
     s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))  # lying on the table: 15 mm steps at both ends
-    assert middle_offset(s, dh, 15.0, 140.0) == (pytest.approx(4.0, abs=0.5), (1, -1))
+    assert middle_offset(s, dh, 15.0, 140.0) == (pytest.approx(4.0, abs=0.5), (1, -1), pytest.approx(134.0, abs=1.0))
     s, dh = _profile((-63.0, 71.0), (-15.0, -10.0))  # one end over a lower pen
-    assert middle_offset(s, dh, 15.0, 134.0, 130.0) == (pytest.approx(4.0, abs=0.5), (1, -1))
+    assert middle_offset(s, dh, 15.0, 134.0, 130.0)[:2] == (pytest.approx(4.0, abs=0.5), (1, -1))
 
 
 def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() -> None:
@@ -291,8 +293,8 @@ def test_an_end_under_a_higher_part_is_half_the_part_length_from_the_end_seen() 
     a hidden end) sits at 0. The middle is 65 mm from the end seen, or half the box's length without a part
     length."""
     s, dh = _profile((-55.0, 75.0), (-15.0, -15.0), over=((45.0, 100.0),))
-    assert middle_offset(s, dh, 15.0, 124.0, 130.0) == (pytest.approx(10.0, abs=0.5), (-1,))
-    assert middle_offset(s, dh, 15.0, 124.0) == (pytest.approx(7.0, abs=0.5), (-1,))
+    assert middle_offset(s, dh, 15.0, 124.0, 130.0) == (pytest.approx(10.0, abs=0.5), (-1,), 0.0)
+    assert middle_offset(s, dh, 15.0, 124.0) == (pytest.approx(7.0, abs=0.5), (-1,), 0.0)
     gap = (s > -10.0) & (s < 10.0)
     dh[gap] -= 15.0  # lower depth inside: the "top" was another part's, lying across this one
     assert middle_offset(s, dh, 15.0, 124.0, 130.0) is None
@@ -306,7 +308,7 @@ def test_the_other_end_is_looked_for_a_part_length_from_the_end_seen() -> None:
     near = np.abs(s) <= 0.6 * 134.0
     past = (s[~near], dh[~near])
     assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0, lambda: past) == (pytest.approx(-15.0, abs=0.5),
-                                                                                 (1, -1))
+                                                                                 (1, -1), pytest.approx(130.0, abs=1.0))
     assert middle_offset(s[near], dh[near], 15.0, 134.0, 130.0) is None
 
 
@@ -315,8 +317,8 @@ def test_a_part_hidden_at_both_ends_covers_all_of_its_own_depth() -> None:
     65 mm of both, so it moves to 10 mm (its true middle, 20 mm, cannot be told); a box whose middle fits the
     depth stays."""
     s, dh = _profile((-45.0, 85.0), (-15.0, -15.0), over=((-100.0, -35.0), (75.0, 100.0)))
-    assert middle_offset(s, dh, 15.0, 130.0, 130.0) == (pytest.approx(10.0, abs=0.5), ())
-    assert middle_offset(s - 15.0, dh, 15.0, 130.0, 130.0) == (0.0, ())
+    assert middle_offset(s, dh, 15.0, 130.0, 130.0) == (pytest.approx(10.0, abs=0.5), (), 0.0)
+    assert middle_offset(s - 15.0, dh, 15.0, 130.0, 130.0) == (0.0, (), 0.0)
 
 
 def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> None:
@@ -450,7 +452,7 @@ def test_boxes_off_along_the_pens_are_put_back_by_the_depth_on_generated_scenes(
         open_ = np.array([o.visible_fraction > 0.95 for o in f.objects])
         errors += [np.linalg.norm(np.subtract(p.position_mm, o.position_mm))
                    for o, p, k in zip(f.objects, poses, open_, strict=True) if k]
-        back += list(np.linalg.norm(middles_in_roi(poses, view.H, f.K, view.pose, 15.0)[open_] - gt[open_, :2],
+        back += list(np.linalg.norm(boxes_in_roi(poses, view.H, f.K, view.pose, 15.0)[open_, :2] - gt[open_, :2],
                                     axis=1))
     assert len(errors) >= 15
     assert np.median(errors) <= 2.0  # the boxes alone: 5.5 mm
