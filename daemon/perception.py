@@ -1,9 +1,8 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
 markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
-→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection, a sure box
-whose depth shows no end of its part trading places with a less sure one on that part whose depth does, and
-each box moved along its part to where the pose's depth put the part's middle; each stage timed. With a
+→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection, and each
+box moved along its part to where the pose's depth put the part's middle; each stage timed. With a
 commissioning baseline the markers are also checked for drift: moved markers, or fewer than two agreeing, stop
 the cycle before detection; hidden markers with the visible ones agreeing use the baseline's homography.
 """
@@ -16,7 +15,6 @@ from typing import Literal
 
 import numpy as np
 
-from daemon.anchoring import depth_anchored_order
 from daemon.board import Board
 from daemon.calibration import MarkerBaseline
 from daemon.detect.detector import Detector
@@ -109,8 +107,6 @@ class Perception:
         t4 = time.perf_counter()
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
-            order = depth_anchored_order(det.boxes, det.scores, det.class_ids, poses, self.part_thickness_mm)
-            det, poses = replace(det, boxes=det.boxes[order]), [poses[k] for k in order]
             det, poses = self._off_the_floor(det, poses)
             det = replace(det, boxes=self._centred_on_poses(det.boxes, poses, view, K))
         t5 = time.perf_counter()

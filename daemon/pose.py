@@ -94,8 +94,6 @@ class Pose:
     """How steeply the part's axis rises along the yaw's direction (cos yaw, sin yaw); 0 where not measured."""
     length_mm: float = 0.0
     """The part's length between its two ends seen in the depth; 0 where they were not both seen."""
-    ends_seen: int = 0
-    """How many of the part's ends (0–2) the depth showed where it placed the middle (:func:`middle_offset`)."""
 
 
 def _homogeneous(pts: np.ndarray) -> np.ndarray:
@@ -558,7 +556,6 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     centre_dir, end_dirs = rays[:1], rays[1:]
     low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
     slope = length = 0.0
-    ends_seen = 0
     if low:
         h = fallback_height_mm
     else:
@@ -582,7 +579,6 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         placed = middle_offset(s - s0, heights - (top + tilt * s), part_thickness_mm,
                                float(np.linalg.norm((ends[1] - ends[0])[:2])),
                                part_length_mm / math.hypot(1.0, slope), past)  # its length, met level
-        ends_seen = 0 if placed is None else len(placed.ends)
         if placed is not None and placed.span:  # the raised end seen at the axis's end, the lower at its top rim
             length = placed.span * math.hypot(1.0, slope) - part_thickness_mm / 2 * abs(slope)
         offset = (0.0 if placed is None else placed.offset) + pick_point_shift(
@@ -597,7 +593,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     if slope:  # rising along the axis the depth was fitted on: along the yaw's direction, or against it
         y = math.radians(yaw)
         rise = math.copysign(math.degrees(math.atan(slope)), slope * (axis[0] * math.cos(y) + axis[1] * math.sin(y)))
-    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise, length, ends_seen)
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise, length)
 
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
