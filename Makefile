@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-# Reproduce the shipped model from scratch: generate the data, train (about 45 min on 2 cores), export, evaluate.
+# Reproduce the shipped model from scratch: generate the data, train (about 45 + 14 min on 2 cores), export, evaluate.
 DATA ?= data
 model: $(STAMP)
 	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 2500 --seed 1000 --preset paper --workers 2
@@ -29,8 +29,10 @@ model: $(STAMP)
 	$(BIN)/binpick synth --out $(DATA)/test_paper --frames 200 --seed 7777 --preset paper --workers 2
 	$(BIN)/binpick train --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
 	    --out runs/shipped --epochs 14 --batch-size 16 --seed 1 --max-minutes 55 --height-channel --quality-focal
-	$(BIN)/binpick export --checkpoint runs/shipped/last.pt --out models/binpick-pens \
-	    --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
+	$(BIN)/binpick train-rebox --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
+	    --out runs/shipped_rebox --steps 3000 --seed 1
+	$(BIN)/binpick export --checkpoint runs/shipped/last.pt --rebox runs/shipped_rebox/rebox.pt \
+	    --out models/binpick-pens --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
 	$(BIN)/binpick eval --dataset $(DATA)/test_paper --model models/binpick-pens.int8.onnx \
 	    --json runs/shipped/eval_test.json --plots runs/shipped/plots --update-card
 

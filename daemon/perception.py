@@ -1,7 +1,8 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
 markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
-→ decode + NMS + edge angle refinement → back to the image (paper Eq. 8) → pose of every detection, and each
+→ decode + NMS → second stage (each box re-boxed from its own crop, if the model card has one) → edge angle
+refinement → back to the image (paper Eq. 8) → pose of every detection, and each
 box moved along its part to where the pose's depth put the part's middle; each stage timed. With a
 commissioning baseline the markers are also checked for drift: moved markers, or fewer than two agreeing, stop
 the cycle before detection; hidden markers with the visible ones agreeing use the baseline's homography.
@@ -98,20 +99,24 @@ class Perception:
             timings.update(warp=0.0, infer=0.0, decode_nms=0.0, pose=0.0, total=timings["markers"])
             return PerceptionResult(view, None, Detections.empty(), [], timings, check)
         roi = warp_roi(color, view.H, self.size)
-        height = roi_height_map(depth, view.H, K, view.pose, self.size) if self.detector.takes_height else None
+        height = roi_height_map(depth, view.H, K, view.pose, self.size) if self.detector.needs_height else None
         t2 = time.perf_counter()
-        loc, conf = self.detector.infer(roi, height)
+        loc, conf = self.detector.infer(roi, height if self.detector.takes_height else None)
         t3 = time.perf_counter()
         det = self.detector.decode(loc, conf)
-        det = replace(det, boxes=refine_angles(roi, det.boxes))
         t4 = time.perf_counter()
+        det = self.detector.rebox(roi, height, det)
+        t5 = time.perf_counter()
+        det = replace(det, boxes=refine_angles(roi, det.boxes))
+        t6 = time.perf_counter()
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
             det, poses = self._off_the_floor(det, poses)
             det = replace(det, boxes=self._centred_on_poses(det.boxes, poses, view, K))
-        t5 = time.perf_counter()
-        timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2) * 1e3, decode_nms=(t4 - t3) * 1e3,
-                       pose=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3)
+        t7 = time.perf_counter()
+        # the second stage is network inference: it counts in "infer" (FORMATS.md §4 names the stages)
+        timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2 + t5 - t4) * 1e3,
+                       decode_nms=(t4 - t3 + t6 - t5) * 1e3, pose=(t7 - t6) * 1e3, total=(t7 - t0) * 1e3)
         return PerceptionResult(view, roi, det, poses, timings, check)
 
     def _off_the_floor(self, det: Detections, poses: list[Pose]) -> tuple[Detections, list[Pose]]:

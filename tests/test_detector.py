@@ -51,6 +51,99 @@ def tiny_height(tiny: dict[str, Path], tmp_path_factory: pytest.TempPathFactory)
     return {"best": best, "fp32": root / "models" / "tiny.onnx", "int8": root / "models" / "tiny.int8.onnx"}
 
 
+@pytest.fixture(scope="module")
+def tiny_rebox(tiny: dict[str, Path], tiny_height: dict[str, Path], tmp_path_factory: pytest.TempPathFactory
+               ) -> dict[str, Path]:
+    """A second stage trained 40 steps on the tiny recording and added to copies of the height models."""
+    from tools.train.rebox import ReboxConfig, train_rebox
+
+    root = tmp_path_factory.mktemp("rebox")
+    ck = train_rebox(ReboxConfig(data=[str(tiny["data"])], out=str(root / "run"), steps=40, batch_size=32, seed=3))
+    fp32, int8 = (_copy_model(tiny_height[k], root / "models") for k in ("fp32", "int8"))
+    assert cli(["export", "--rebox", str(ck), "--out", str(root / "models" / "tiny")]) == 0
+    return {"run": root / "run", "checkpoint": ck, "fp32": fp32, "int8": int8,
+            "rebox": root / "models" / "tiny.rebox.onnx"}
+
+
+def _roi_and_height(data: Path, index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    from daemon.height_map import roi_height_map
+    from daemon.markers import MarkerDetector, locate_roi, warp_roi
+    from daemon.recording import Recording
+
+    rec = Recording(data)
+    frame = rec.read(rec.indices[index])
+    view = locate_roi(MarkerDetector(rec.info.board), frame.color, frame.K, rec.info.camera.dist, 300)
+    return warp_roi(frame.color, view.H, 300), roi_height_map(frame.depth, view.H, frame.K, view.pose, 300)
+
+
+def test_the_second_stage_trains_and_is_named_in_both_cards(tiny_rebox: dict[str, Path]) -> None:
+    history = json.loads((tiny_rebox["run"] / "history.json").read_text())
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    assert (tiny_rebox["run"] / "learning_curves.png").stat().st_size > 5000
+    cards = [load_card(card_path(tiny_rebox[k])) for k in ("fp32", "int8")]
+    assert cards[0].rebox == cards[1].rebox and cards[0].rebox is not None
+    assert cards[0].rebox.file == "tiny.rebox.onnx" and cards[0].rebox.training["steps"] == 40
+    assert "binpick train-rebox" not in cards[0].training["command"]  # the first stage's provenance is kept
+
+
+def test_the_second_stage_runs_in_the_detector_as_in_pytorch(tiny: dict[str, Path],
+                                                            tiny_rebox: dict[str, Path]) -> None:
+    from daemon.detect.rebox import box_crops
+    from daemon.perception import Perception
+    from daemon.recording import Recording
+    from tools.train.rebox import load_rebox
+
+    roi, height = _roi_and_height(tiny["data"])
+    det = Detector(tiny_rebox["fp32"], score_threshold=1e-4)  # a barely trained model
+    assert det.reboxer is not None and det.needs_height
+    first = det.decode(*det.infer(roi, height))
+    assert len(first) > 0
+    model, _ = load_rebox(tiny_rebox["checkpoint"])
+    crops = box_crops(roi, height, first.boxes, det.reboxer.card)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(crops)).numpy()
+    np.testing.assert_allclose(det.reboxer.session.run(None, {"crops": crops})[0], expected, atol=1e-4)
+    second = det.detect(roi, height)
+    np.testing.assert_array_equal(second.scores, first.scores)  # re-boxing moves boxes, never rescores them
+    assert np.abs(second.boxes - first.boxes).max() > 1e-3
+    with pytest.raises(ValueError, match="second stage needs the ROI height map"):
+        det.rebox(roi, None, first)
+    rec = Recording(tiny["data"])
+    frame = rec.read(rec.indices[0])
+    cycle = Perception(rec.info.board, det, dist=rec.info.camera.dist).process(frame.color, frame.depth, frame.K)
+    assert len(cycle.detections) > 0 and cycle.timings_ms["infer"] > 0
+
+
+def test_runtime_refuses_a_bad_second_stage(tiny_rebox: dict[str, Path], tmp_path: Path) -> None:
+    model = _copy_model(tiny_rebox["fp32"], tmp_path / "a")
+    with pytest.raises(ModelError, match=r"second-stage \(rebox\) model file missing"):
+        Detector(model)
+    data = bytearray(tiny_rebox["rebox"].read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / "a" / "tiny.rebox.onnx").write_bytes(bytes(data))
+    with pytest.raises(ModelError, match=r"rebox\.sha256"):
+        Detector(model)
+    (tmp_path / "a" / "tiny.rebox.onnx").write_bytes(tiny_rebox["rebox"].read_bytes())
+    card = json.loads(card_path(model).read_text())
+    card["rebox"]["crop_length_px"] = 96
+    card_path(model).write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"are not \[N, 4, 40, 96\]"):
+        Detector(model)
+
+
+def test_export_writes_both_stages_at_once(tiny_height: dict[str, Path], tiny_rebox: dict[str, Path],
+                                           tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "both" / "m"
+    assert cli(["export", "--checkpoint", str(tiny_height["best"]), "--rebox", str(tiny_rebox["checkpoint"]),
+                "--out", str(out)]) == 0
+    card = load_card(card_path(out.with_suffix(".onnx")))
+    assert card.rebox is not None and (out.parent / card.rebox.file).is_file()
+    Detector(out.with_suffix(".onnx"))
+    assert cli(["export", "--rebox", str(tiny_rebox["checkpoint"]), "--out", str(tmp_path / "none" / "m")]) == 1
+    assert "no model card at" in capsys.readouterr().err
+    assert cli(["export", "--out", str(out)]) == 2
+
+
 def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str, Path],
                                                                   tiny_height: dict[str, Path]) -> None:
     from daemon.height_map import roi_height_map

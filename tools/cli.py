@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("tools.labels.import_cmd", "convert roLabelImg / DOTA annotations into a .rbox image set"),
     "priors": ("tools.priors_cmd", "count DRBox-v2 priors and time their matching per angle step (Table 1)"),
     "train": ("tools.train_cmd", "train a DRBox-v2 detector (needs the train extra)"),
+    "train-rebox": ("tools.train_rebox_cmd", "train the second stage that re-boxes each detection (train extra)"),
     "export": ("tools.export_cmd", "export a checkpoint to ONNX fp32 + int8 with model cards (train extra)"),
     "eval": ("tools.eval_cmd", "evaluate a model on labelled data: AP11 (Table 2), pose errors (Table 3), plots"),
     "bench": ("tools.bench_cmd", "time the perception cycle per stage (FORMATS.md §4)"),

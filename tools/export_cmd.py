@@ -1,23 +1,29 @@
 """Export a trained checkpoint to ONNX (backbone + heads), fp32 and int8, each with its model card.
 
 int8 is calibrated on ROI crops of ``--calib`` (a recording or ``.rbox`` set). Writes ``OUT.onnx`` +
-``OUT.json`` (fp32) and ``OUT.int8.onnx`` + ``OUT.int8.json``.
+``OUT.json`` (fp32) and ``OUT.int8.onnx`` + ``OUT.int8.json``. With ``--rebox`` (a ``binpick train-rebox``
+checkpoint) also the second stage, ``OUT.rebox.onnx`` (fp32, used by both), named in both cards; without
+``--checkpoint`` it is added to the cards already at ``OUT``.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
-from daemon.detect.model_card import threshold_problem
+from daemon.detect.model_card import ModelError, ReboxCard, card_path, load_card, threshold_problem, write_card
 
 UNSURE_NMS_IOU = 0.4
 """The NMS IoU below the operating threshold unless told (the shipped model's; docs/detector.md)."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a training checkpoint (best.pt)")
+    parser.add_argument("--checkpoint", help="a training checkpoint (last.pt); omit to add --rebox to the models "
+                        "already at --out")
+    parser.add_argument("--rebox", help="a second-stage checkpoint (binpick train-rebox: rebox.pt)")
     parser.add_argument("--out", required=True, help="output path without suffix, e.g. models/binpick-pens")
     parser.add_argument("--calib", nargs="*", default=[], help="ROI data for int8 calibration (omit: fp32 only)")
     parser.add_argument("--calib-images", type=int, default=128, help="calibration images (default 128)")
@@ -34,32 +40,66 @@ def main(args: argparse.Namespace) -> int:
     if problem := threshold_problem(args.score_threshold, args.nms_iou, unsure):
         print(f"error: --{problem[0].replace('_', '-')}: {problem[1]}", file=sys.stderr)
         return 2
+    if args.checkpoint is None and args.rebox is None:
+        print("error: give --checkpoint, --rebox or both", file=sys.stderr)
+        return 2
     try:
         from tools.train.data import load_datasets
-        from tools.train.export import calibration_inputs, export_onnx, quantize_int8, write_model
+        from tools.train.export import calibration_inputs, export_onnx, quantize_int8, write_model, write_rebox
+        from tools.train.rebox import load_rebox
         from tools.train.trainer import load_checkpoint
     except ImportError as e:
         print(f"error: export needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
         return 1
-    ck = Path(args.checkpoint)
-    if not ck.is_file():
-        print(f"error: {ck}: checkpoint not found", file=sys.stderr)
-        return 1
-    model, meta = load_checkpoint(ck)
+    for given in (args.checkpoint, args.rebox):
+        if given is not None and not Path(given).is_file():
+            print(f"error: {given}: checkpoint not found", file=sys.stderr)
+            return 1
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+
+    def export_rebox() -> ReboxCard:
+        return write_rebox(*load_rebox(args.rebox), out.with_name(out.name + ".rebox.onnx"))
+
+    if args.checkpoint is None:
+        return _add_rebox(out, export_rebox)
+    rebox = None
+    if args.rebox:
+        rebox = export_rebox()
+        print(f"wrote {rebox.file} (second stage)")
+    model, meta = load_checkpoint(Path(args.checkpoint))
     size = int(meta["priors"]["image_size"])
     name = args.name or out.name
     fp32 = out.with_suffix(".onnx")
     export_onnx(model, fp32, size)
-    thresholds = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou, "nms_iou_unsure": unsure}
-    write_model(fp32, name=name, precision="fp32", meta=meta, **thresholds)
+    common = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou, "nms_iou_unsure": unsure,
+              "rebox": rebox}
+    write_model(fp32, name=name, precision="fp32", meta=meta, **common)
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:
         samples, _ = load_datasets([Path(p) for p in args.calib], size, list(meta["classes"]),
                                    with_height=meta["in_channels"] == 4)
         int8 = out.with_name(out.name + ".int8.onnx")
         quantize_int8(fp32, int8, calibration_inputs(samples, args.calib_images))
-        write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, **thresholds)
+        write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, **common)
         print(f"wrote {int8} ({int8.stat().st_size / 1e6:.1f} MB) and its card")
+    return 0
+
+
+def _add_rebox(out: Path, export_rebox: Callable[[], ReboxCard]) -> int:
+    """Export the second stage beside the models already at ``out`` and name it in their cards."""
+    cards = [card_path(p) for p in (out.with_suffix(".onnx"), out.with_name(out.name + ".int8.onnx"))]
+    cards = [c for c in cards if c.is_file()]
+    if not cards:
+        print(f"error: no model card at {out}.json or {out}.int8.json to add the second stage to", file=sys.stderr)
+        return 1
+    try:
+        loaded = [load_card(c) for c in cards]
+    except ModelError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    rebox = export_rebox()
+    for c, card in zip(cards, loaded, strict=True):
+        write_card(replace(card, rebox=rebox), c)
+        print(f"added the second stage {rebox.file} to {c}")
     return 0

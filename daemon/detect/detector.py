@@ -16,6 +16,7 @@ from daemon.detect.cpu import this_cpu
 from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card, sha256_file
 from daemon.detect.postprocess import Detections, postprocess
 from daemon.detect.priors import make_priors, prior_count
+from daemon.detect.rebox import Reboxer
 
 log = logging.getLogger("binpick.detector")
 
@@ -50,6 +51,9 @@ class Detector:
         except Exception as e:  # ORT raises its own exception types for unreadable graphs
             raise ModelError(f"{self.model_path}: ONNX Runtime cannot load it ({e})") from None
         self._check_shapes()
+        self.reboxer = (None if self.card.rebox is None else
+                        Reboxer(self.card.rebox, self.model_path.parent, session_options(threads)))
+        """The card's second stage, which re-boxes each detection from its own crop (None: the card has none)."""
         if self.card.precision == "int8" and (self.card.weight_bits or 8) > 7 and not this_cpu()["vnni"]:
             log.warning("%s: int8 weights at full range on a CPU without VNNI (%s) may overflow and give other "
                         "detections than where the model was checked; re-export it with binpick export (7-bit "
@@ -77,6 +81,11 @@ class Detector:
     def takes_height(self) -> bool:
         """Whether the network's input includes the ROI height map (:func:`daemon.height_map.roi_height_map`)."""
         return self.card.input_channels == 4
+
+    @property
+    def needs_height(self) -> bool:
+        """Whether the network or its second stage takes the ROI height map."""
+        return self.takes_height or self.reboxer is not None
 
     def _check_shapes(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -111,6 +120,15 @@ class Detector:
         return postprocess(loc, conf, self.priors, self.card.variances, score_threshold=self.score_threshold,
                            nms_iou=self.nms_iou, sure_score=self.sure_score, nms_iou_unsure=self.nms_iou_unsure)
 
+    def rebox(self, roi: np.ndarray, height: np.ndarray | None, det: Detections) -> Detections:
+        """The detections re-boxed by the card's second stage (unchanged without one)."""
+        if self.reboxer is None or not len(det):
+            return det
+        if height is None:
+            raise ValueError(f"{self.model_path.name}: its second stage needs the ROI height map (from depth)")
+        return Detections(self.reboxer(roi, height, det.boxes), det.scores, det.class_ids)
+
     def detect(self, roi: np.ndarray, height: np.ndarray | None = None) -> Detections:
-        """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one)."""
-        return self.decode(*self.infer(roi, height))
+        """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one),
+        re-boxed by the second stage if the card has one."""
+        return self.rebox(roi, height, self.decode(*self.infer(roi, height)))

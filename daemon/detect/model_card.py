@@ -23,6 +23,23 @@ INPUT_LAYOUTS = {3: "NCHW float32 BGR 0..255 (normalised inside the graph)",
 """The network input for each channel count: colour only, or colour and the ROI height map."""
 
 
+@dataclass(frozen=True)
+class ReboxCard:
+    """The second-stage network of a model card: its file and the crop it takes."""
+
+    file: str
+    """ONNX file name, in the card's folder."""
+    sha256: str
+    crop_length_px: int = 128
+    crop_width_px: int = 40
+    span: float = 2.0
+    """The crop covers this many box lengths along the box (and the same scale across it)."""
+    scales: tuple[float, ...] = (0.1, 0.05, 5.0, 0.1, 0.1)
+    """Network output units: along and across the box (box lengths), angle (degrees), then the part's log
+    length and log width (learnt, not applied: :mod:`daemon.detect.rebox`)."""
+    training: dict[str, Any] = field(default_factory=dict)
+
+
 class ModelError(RuntimeError):
     """The model or its card cannot be used; the message names the file."""
 
@@ -56,6 +73,8 @@ class ModelCard:
     the key) may overflow on a CPU without VNNI (:mod:`daemon.detect.cpu`)."""
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
+    rebox: ReboxCard | None = None
+    """The second stage that re-boxes each detection from its own crop (:mod:`daemon.detect.rebox`), if any."""
     format: str = CARD_FORMAT
 
     def to_json(self) -> dict[str, Any]:

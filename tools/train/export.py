@@ -13,6 +13,7 @@ from __future__ import annotations
 import tempfile
 import warnings
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -21,28 +22,40 @@ import torch
 from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, card_path, sha256_file, write_card
+from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, ReboxCard, card_path, sha256_file, write_card
 from daemon.detect.priors import PriorConfig
 from tools.train.data import RoiSample, to_tensor_layout
 from tools.train.network import DRBoxNet
+from tools.train.rebox import ReboxNet
 
 OPSET = 17
 INT8_WEIGHT_BITS = 7
 """The int8 weights' range (``reduce_range``): no overflow on CPUs without VNNI (module docstring)."""
 
 
+def _write_onnx(model: torch.nn.Module, dummy: torch.Tensor, path: Path, inputs: list[str], outputs: list[str],
+                dynamic_axes: dict[str, dict[int, str]] | None = None) -> None:
+    """Export ``model`` in eval mode to ``path`` (written whole or not at all)."""
+    model.eval()
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        # the TorchScript exporter is deprecated but needs no onnxscript, and exports these plain CNNs exactly
+        warnings.simplefilter("ignore", DeprecationWarning)
+        tmp_path = Path(tmp) / path.name
+        torch.onnx.export(model, (dummy,), str(tmp_path), input_names=inputs, output_names=outputs,
+                          dynamic_axes=dynamic_axes, opset_version=OPSET, dynamo=False)
+        path.write_bytes(tmp_path.read_bytes())
+
+
 def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
     """Write the fp32 graph: input ``image`` (1, C, S, S) BGR 0..255 (and height in mm if C = 4), outputs
     ``loc`` and ``conf``."""
-    model.eval()
-    dummy = torch.zeros(1, model.in_channels, size, size)
-    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
-        # the TorchScript exporter is deprecated but needs no onnxscript, and exports this plain CNN exactly
-        warnings.simplefilter("ignore", DeprecationWarning)
-        tmp_path = Path(tmp) / path.name
-        torch.onnx.export(model, (dummy,), str(tmp_path), input_names=["image"], output_names=["loc", "conf"],
-                          opset_version=OPSET, dynamo=False)
-        path.write_bytes(tmp_path.read_bytes())
+    _write_onnx(model, torch.zeros(1, model.in_channels, size, size), path, ["image"], ["loc", "conf"])
+
+
+def export_rebox_onnx(model: ReboxNet, path: Path, card: ReboxCard) -> None:
+    """Write the second stage's fp32 graph: input ``crops`` (N, 4, W, L), output ``offsets`` (N, 3)."""
+    _write_onnx(model, torch.zeros(1, 4, card.crop_width_px, card.crop_length_px), path, ["crops"], ["offsets"],
+                {"crops": {0: "n"}, "offsets": {0: "n"}})
 
 
 class _RoiReader(CalibrationDataReader):
@@ -78,8 +91,20 @@ def calibration_inputs(samples: list[RoiSample], count: int, seed: int = 0) -> l
             for i in idx]
 
 
+def write_rebox(model: ReboxNet, meta: dict[str, Any], path: Path) -> ReboxCard:
+    """Export a trained second stage to ``path`` and return the card section that names it."""
+    crop = ReboxCard(**{**meta["card"], "scales": tuple(meta["card"]["scales"])})
+    export_rebox_onnx(model, path, crop)
+    cfg = meta["config"]
+    return replace(crop, file=path.name, sha256=sha256_file(path), training={
+        "command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []), "steps": cfg["steps"],
+        "seed": cfg["seed"], "batch_size": cfg["batch_size"], "lr": cfg["lr"],
+        "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
+        "history_last": meta["history"][-1] if meta["history"] else {}})
+
+
 def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], score_threshold: float,
-                nms_iou: float, nms_iou_unsure: float | None = None) -> ModelCard:
+                nms_iou: float, nms_iou_unsure: float | None = None, rebox: ReboxCard | None = None) -> ModelCard:
     """Write the card of an exported ONNX file (sha256 of the file as written)."""
     cfg = meta["config"]
     channels = int(meta["in_channels"])
@@ -94,6 +119,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
                   "lr": cfg["lr"], "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
                   "history_last": meta["history"][-1] if meta["history"] else {}},
+        rebox=rebox,
     )
     write_card(card, card_path(path))
     return card
