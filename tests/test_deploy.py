@@ -57,6 +57,7 @@ def test_make_install_produces_the_expected_tree(destdir: Path) -> None:
         "opt/binpick/venv/bin/binpick", "opt/binpick/venv/bin/python", "opt/binpick/venv/pyvenv.cfg",
         "opt/binpick/models/binpick-pens.int8.onnx", "opt/binpick/models/binpick-pens.int8.json",
         "opt/binpick/models/binpick-pens.onnx", "opt/binpick/models/binpick-pens.json",
+        "opt/binpick/models/binpick-pens.rebox.onnx",
         "opt/binpick/share/demo/demo.toml", "opt/binpick/share/demo/recording/recording.json",
         "opt/binpick/share/systemd/port502.conf", "opt/binpick/share/doc/deployment.md",
     ]

@@ -29,6 +29,8 @@ def test_shipped_model_card(detector: Detector) -> None:
     assert card.precision == "int8" and card.classes == ["pen"] and card.backbone == "compact"
     assert card.training["command"].startswith("binpick train") and card.gflops < 1.0
     assert SHIPPED.stat().st_size < 5e6
+    assert card.rebox is not None and card.rebox.training["command"].startswith("binpick train-rebox")
+    assert detector.reboxer is not None and (SHIPPED.parent / card.rebox.file).stat().st_size < 5e6
 
 
 def _found(det_boxes: np.ndarray, gt: np.ndarray, threshold: float = 0.5) -> np.ndarray:
