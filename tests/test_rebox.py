@@ -58,15 +58,20 @@ def test_encode_and_decode_are_inverse_and_keep_the_size() -> None:
     np.testing.assert_allclose(decode(boxes, np.zeros((200, 3)), CARD), boxes, atol=1e-9)
 
 
-def test_a_box_turned_half_a_turn_gives_the_half_turned_crop_and_offsets() -> None:
-    pytest.importorskip("torch", reason="the train extra (PyTorch) is not installed")
-    from tools.train.rebox import _flip, training_targets
-
-    rng = np.random.default_rng(1)
+def _scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A random ROI with its height map, five boxes and a truth near each."""
     roi = rng.integers(0, 255, (300, 300, 3), dtype=np.uint8)
     height = rng.uniform(0, 60, (300, 300)).astype(np.float32)
     boxes, truth = _random_boxes(rng, 5), _random_boxes(rng, 5)
     truth[:, :2] = boxes[:, :2] + rng.normal(0, 8, (5, 2))
+    return roi, height, boxes, truth
+
+
+def test_a_box_turned_half_a_turn_gives_the_half_turned_crop_and_offsets() -> None:
+    pytest.importorskip("torch", reason="the train extra (PyTorch) is not installed")
+    from tools.train.rebox import _flip, training_targets
+
+    roi, height, boxes, truth = _scene(np.random.default_rng(1))
     turned = boxes.copy()
     turned[:, 4] += 180.0  # the same box, its axis the other way round
     x, t = box_crops(roi, height, boxes, CARD), training_targets(boxes, truth, CARD)
@@ -82,11 +87,7 @@ def test_a_mirrored_image_gives_the_flipped_crop_and_offsets() -> None:
     from tools.train.data import flip_horizontal
     from tools.train.rebox import _flip, training_targets
 
-    rng = np.random.default_rng(2)
-    roi = rng.integers(0, 255, (300, 300, 3), dtype=np.uint8)
-    height = rng.uniform(0, 60, (300, 300)).astype(np.float32)
-    boxes, truth = _random_boxes(rng, 5), _random_boxes(rng, 5)
-    truth[:, :2] = boxes[:, :2] + rng.normal(0, 8, (5, 2))
+    roi, height, boxes, truth = _scene(np.random.default_rng(2))
     roi_m, boxes_m = flip_horizontal(roi, boxes)
     truth_m = flip_horizontal(roi, truth)[1]
     height_m = np.ascontiguousarray(height[:, ::-1])
