@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-# Reproduce the shipped model from scratch: generate the data, train (about 45 + 14 min on 2 cores), export, evaluate.
+# Reproduce the shipped model from scratch: generate the data, train (about 45 + 10 min on 2 cores, the second stage the 10), export, evaluate.
 DATA ?= data
 model: $(STAMP)
 	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 2500 --seed 1000 --preset paper --workers 2
