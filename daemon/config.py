@@ -105,6 +105,8 @@ class DetectorConfig:
     nms_iou_unsure: float = 0.0
     """Rotated-NMS IoU threshold for boxes at or below the card's operating threshold (matters only with a lower
     ``score_threshold``); 0 uses the model card's."""
+    second_stage: bool = True
+    """Re-box each detection with the model card's second stage, where the card has one (about 1 ms a cycle)."""
 
 
 @dataclass(frozen=True)

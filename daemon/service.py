@@ -27,7 +27,7 @@ from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rb
 from daemon.calibration import Calibration, CalibrationError, RobotTransform, load_calibration
 from daemon.camera import make_camera
 from daemon.config import Config
-from daemon.detect.detector import Detector
+from daemon.detect.detector import detector_for
 from daemon.drift import MarkerCheck, MarkerState
 from daemon.grabber import FrameGrabber
 from daemon.perception import STAGES, Perception, PerceptionResult
@@ -92,9 +92,7 @@ class Service:
 
     def __init__(self, config: Config, *, camera_factory: Callable[[], Any] | None = None) -> None:
         self.config = config
-        d = config.detector
-        self.detector = Detector(d.model, threads=d.threads, score_threshold=d.score_threshold or None,
-                                 nms_iou=d.nms_iou or None, nms_iou_unsure=d.nms_iou_unsure or None)
+        self.detector = detector_for(config.detector)
         self.calibration: Calibration | None = self._load_calibration()
         self.perception = self._perception()
         self.grabber = FrameGrabber(camera_factory or (lambda: make_camera(config.camera)),

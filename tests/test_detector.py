@@ -131,6 +131,27 @@ def test_runtime_refuses_a_bad_second_stage(tiny_rebox: dict[str, Path], tmp_pat
         Detector(model)
 
 
+def test_the_second_stage_can_be_left_out(tiny: dict[str, Path], tiny_rebox: dict[str, Path], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """``detector.second_stage = false`` (or ``--no-second-stage``) runs the first stage alone, and then does not
+    need the second stage's file."""
+    from daemon.config import load_config
+    from daemon.detect.detector import detector_for
+
+    model = _copy_model(tiny_rebox["fp32"], tmp_path / "a")  # without its second stage's file
+    config = tmp_path / "binpick.toml"
+    config.write_text(f'[detector]\nmodel = "{model}"\nscore_threshold = 0.0001\nsecond_stage = false\n')
+    det = detector_for(load_config(config).detector)
+    assert det.reboxer is None
+    roi, height = _roi_and_height(tiny["data"])
+    first, both = det.detect(roi, height), Detector(tiny_rebox["fp32"], score_threshold=1e-4).detect(roi, height)
+    np.testing.assert_array_equal(first.scores, both.scores)
+    assert np.abs(first.boxes - both.boxes).max() > 1e-3
+    assert cli(["eval", "--dataset", str(tiny["data"]), "--model", str(model), "--json", str(tmp_path / "e.json"),
+                "--no-second-stage", "--update-card"]) == 2
+    assert "not with --no-second-stage" in capsys.readouterr().err
+
+
 def test_export_writes_both_stages_at_once(tiny_height: dict[str, Path], tiny_rebox: dict[str, Path],
                                            tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "both" / "m"

@@ -32,12 +32,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", required=True, help="where to write the FORMATS.md §4 report")
     parser.add_argument("--frames", type=int_at_least(1), default=200, help="cycles to time (frames repeat)")
     parser.add_argument("--threads", type=int_at_least(1), default=2, help="ONNX Runtime intra-op threads")
+    parser.add_argument("--no-second-stage", action="store_true", help="leave out the card's second stage (re-boxing)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         rec = Recording(args.dataset)
-        detector = Detector(args.model, threads=args.threads)
+        detector = Detector(args.model, threads=args.threads, second_stage=not args.no_second_stage)
     except (RecordingError, ModelError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

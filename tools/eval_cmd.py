@@ -54,6 +54,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="rotated-NMS IoU threshold at or below the card's operating threshold (default: "
                              "the card's)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-second-stage", action="store_true",
+                        help="leave out the card's second stage (re-boxing), to see what it does")
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
 
 
@@ -166,6 +168,9 @@ def main(args: argparse.Namespace) -> int:
     if Path(args.json).resolve() == card_path(args.model).resolve():
         print(f"error: --json {args.json} would overwrite the model's card; choose another file", file=sys.stderr)
         return 2
+    if args.update_card and args.no_second_stage:
+        print("error: --update-card records the model as its card has it: not with --no-second-stage", file=sys.stderr)
+        return 2
     if args.worst < 0:
         print(f"error: --worst {args.worst}: the number of worst matches to list must be 0 or more", file=sys.stderr)
         return 2
@@ -174,7 +179,8 @@ def main(args: argparse.Namespace) -> int:
         plots.mkdir(parents=True, exist_ok=True)
     try:
         detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold,
-                            nms_iou=args.nms_iou, nms_iou_unsure=args.nms_iou_unsure)
+                            nms_iou=args.nms_iou, nms_iou_unsure=args.nms_iou_unsure,
+                            second_stage=not args.no_second_stage)
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         if is_recording:
             frames, names, timings = _recording_frames(args, detector, plots)

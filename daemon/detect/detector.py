@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import onnxruntime as ort
@@ -17,6 +18,9 @@ from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card
 from daemon.detect.postprocess import Detections, postprocess
 from daemon.detect.priors import make_priors, prior_count
 from daemon.detect.rebox import Reboxer
+
+if TYPE_CHECKING:
+    from daemon.config import DetectorConfig
 
 log = logging.getLogger("binpick.detector")
 
@@ -39,7 +43,7 @@ class Detector:
     """Detects rotated boxes in ROI images with a verified ONNX model."""
 
     def __init__(self, model_path: str | Path, *, threads: int = 2, score_threshold: float | None = None,
-                 nms_iou: float | None = None, nms_iou_unsure: float | None = None) -> None:
+                 nms_iou: float | None = None, nms_iou_unsure: float | None = None, second_stage: bool = True) -> None:
         self.model_path = Path(model_path)
         if not self.model_path.is_file():
             raise ModelError(f"{self.model_path}: model file missing")
@@ -54,9 +58,10 @@ class Detector:
         except Exception as e:  # ORT raises its own exception types for unreadable graphs
             raise ModelError(f"{self.model_path}: ONNX Runtime cannot load it ({e})") from None
         self._check_shapes()
-        self.reboxer = (None if self.card.rebox is None else
+        self.reboxer = (None if self.card.rebox is None or not second_stage else
                         Reboxer(self.card.rebox, self.model_path.parent, session_options(threads)))
-        """The card's second stage, which re-boxes each detection from its own crop (None: the card has none)."""
+        """The card's second stage, which re-boxes each detection from its own crop (None: the card has none, or
+        ``second_stage`` is off)."""
         if self.card.precision == "int8" and (self.card.weight_bits or 8) > 7 and not this_cpu()["vnni"]:
             log.warning("%s: int8 weights at full range on a CPU without VNNI (%s) may overflow and give other "
                         "detections than where the model was checked; re-export it with binpick export (7-bit "
@@ -135,3 +140,9 @@ class Detector:
         """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one),
         re-boxed by the second stage if the card has one."""
         return self.rebox(roi, height, self.decode(*self.infer(roi, height)))
+
+
+def detector_for(d: DetectorConfig) -> Detector:
+    """The detector a configuration's ``[detector]`` section asks for (0 thresholds: the card's)."""
+    return Detector(d.model, threads=d.threads, score_threshold=d.score_threshold or None, nms_iou=d.nms_iou or None,
+                    nms_iou_unsure=d.nms_iou_unsure or None, second_stage=d.second_stage)

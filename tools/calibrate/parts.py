@@ -8,7 +8,7 @@ import numpy as np
 
 from daemon.calibration import Calibration
 from daemon.camera import Frame
-from daemon.detect.detector import Detector
+from daemon.detect.detector import detector_for
 from daemon.drift import MarkerCheck
 from daemon.perception import Perception
 from tools.calibrate.source import Cell
@@ -28,8 +28,7 @@ class Part:
 def perception(cell: Cell, calibration: Calibration | None) -> Perception:
     """The perception the daemon would run with this configuration and calibration."""
     d, p = cell.config.detector, cell.config.pose
-    detector = Detector(d.model, threads=d.threads, score_threshold=d.score_threshold or None,
-                        nms_iou=d.nms_iou or None)
+    detector = detector_for(d)
     return Perception(cell.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
                       baseline=calibration.baseline if calibration else None,
                       drift_px=cell.config.calibration.drift_px)
