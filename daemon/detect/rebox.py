@@ -44,13 +44,15 @@ def crop_transforms(boxes: np.ndarray, card: ReboxCard) -> np.ndarray:
 def box_crops(roi: np.ndarray, height: np.ndarray, boxes: np.ndarray, card: ReboxCard) -> np.ndarray:
     """The network input (N, 4, W, L) float32: BGR 0..255 (bilinear) and height mm (nearest, 0 outside)."""
     size = (card.crop_length_px, card.crop_width_px)
+    colour = np.empty((len(boxes), card.crop_width_px, card.crop_length_px, 3), np.uint8)
     out = np.empty((len(boxes), 4, card.crop_width_px, card.crop_length_px), np.float32)
     h = np.ascontiguousarray(height, np.float32)
     for k, m in enumerate(crop_transforms(boxes, card)):
-        out[k, :3] = cv2.warpAffine(roi, m, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_REPLICATE).transpose(2, 0, 1)
-        out[k, 3] = cv2.warpAffine(h, m, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        cv2.warpAffine(roi, m, size, dst=colour[k], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)
+        cv2.warpAffine(h, m, size, dst=out[k, 3], flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    out[:, :3] = colour.transpose(0, 3, 1, 2)  # one conversion for all boxes
     return out
 
 
