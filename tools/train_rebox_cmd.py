@@ -1,6 +1,8 @@
-"""Train the second stage that re-boxes each detection from its own crop (``binpick train-rebox``; needs
-``[train]``). Writes ``rebox.pt``, ``history.json`` and ``learning_curves.png`` into ``--out``; ``binpick export
---rebox`` puts it beside a model and names it in the model's card."""
+"""Train the second stage, which re-boxes each detection from its own crop (``binpick train-rebox``; ``[train]``).
+
+Writes ``rebox.pt``, ``history.json`` and ``learning_curves.png`` into ``--out``; ``binpick export --rebox``
+puts it beside a model and names it in the model's card.
+"""
 
 from __future__ import annotations
 
@@ -15,11 +17,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", required=True, help="recordings with depth to train on")
     parser.add_argument("--val", nargs="*", default=[], help="validation recordings (default: the last 50 images)")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--steps", type=int_at_least(1), default=3000)
+    parser.add_argument("--steps", type=int_at_least(1), default=3000, help="training steps (default 3000)")
     parser.add_argument("--batch-size", type=int_at_least(1), default=128, help="boxes per step")
-    parser.add_argument("--lr", type=positive_float, default=2e-3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int_at_least(1), default=2)
+    parser.add_argument("--lr", type=positive_float, default=2e-3, help="peak learning rate (one-cycle)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the drawn boxes and the weights")
+    parser.add_argument("--threads", type=int_at_least(1), default=2, help="PyTorch threads")
 
 
 def main(args: argparse.Namespace) -> int:
