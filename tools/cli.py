@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 from collections.abc import Callable, Collection
 
@@ -63,6 +64,11 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def command_line(name: str) -> str:
+    """The ``binpick NAME …`` command this process runs, as recorded in checkpoints and model cards."""
+    return f"binpick {name} " + shlex.join(sys.argv[2:])
 
 
 def positive_float(text: str) -> float:

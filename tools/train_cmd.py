@@ -7,9 +7,9 @@ Shows a progress bar per epoch, validates every epoch (loss, AP11 at ArIoU 0.5/0
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 
+from tools.cli import command_line
 from tools.train.data import MIN_VISIBLE
 
 
@@ -56,7 +56,7 @@ def main(args: argparse.Namespace) -> int:
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,
-                      bf16=args.bf16, command="binpick train " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
+                      bf16=args.bf16, command=command_line("train"))
     try:
         train(cfg, resume=args.resume)
     except ValueError as e:

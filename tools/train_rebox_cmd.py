@@ -7,10 +7,9 @@ puts it beside a model and names it in the model's card.
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 
-from tools.cli import int_at_least, positive_float
+from tools.cli import command_line, int_at_least, positive_float
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +31,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     cfg = ReboxConfig(data=args.data, val=args.val, out=args.out, steps=args.steps, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads,
-                      command="binpick train-rebox " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []))
+                      command=command_line("train-rebox"))
     try:
         train_rebox(cfg)
     except ValueError as e:

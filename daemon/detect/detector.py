@@ -14,7 +14,7 @@ import numpy as np
 import onnxruntime as ort
 
 from daemon.detect.cpu import this_cpu
-from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card, sha256_file
+from daemon.detect.model_card import ModelCard, ModelError, card_path, load_card, verified_session
 from daemon.detect.postprocess import Detections, postprocess
 from daemon.detect.priors import make_priors, prior_count
 from daemon.detect.rebox import Reboxer
@@ -48,15 +48,7 @@ class Detector:
         if not self.model_path.is_file():
             raise ModelError(f"{self.model_path}: model file missing")
         self.card: ModelCard = load_card(card_path(self.model_path))
-        digest = sha256_file(self.model_path)
-        if digest != self.card.sha256:
-            raise ModelError(f"{self.model_path}: sha256 {digest[:12]}… does not match its card "
-                             f"({self.card.sha256[:12]}…): corrupt or replaced model")
-        try:
-            self.session = ort.InferenceSession(str(self.model_path), session_options(threads),
-                                                providers=["CPUExecutionProvider"])
-        except Exception as e:  # ORT raises its own exception types for unreadable graphs
-            raise ModelError(f"{self.model_path}: ONNX Runtime cannot load it ({e})") from None
+        self.session = verified_session(self.model_path, self.card.sha256, session_options(threads), "its card")
         self._check_shapes()
         self.reboxer = (None if self.card.rebox is None or not second_stage else
                         Reboxer(self.card.rebox, self.model_path.parent, session_options(threads)))

@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import onnxruntime as ort
+
 from daemon.atomic import write_json_atomic
 from daemon.config import load_tagged_json
 from daemon.detect.encoding import VARIANCES
@@ -93,6 +95,18 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def verified_session(path: Path, sha256: str, options: ort.SessionOptions, against: str) -> ort.InferenceSession:
+    """An ONNX Runtime session of ``path`` once its bytes match ``sha256`` (named ``against`` in the error)."""
+    digest = sha256_file(path)
+    if digest != sha256:
+        raise ModelError(f"{path}: sha256 {digest[:12]}… does not match {against} ({sha256[:12]}…): corrupt or "
+                         "replaced model")
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as e:  # ORT raises its own exception types for unreadable graphs
+        raise ModelError(f"{path}: ONNX Runtime cannot load it ({e})") from None
 
 
 def load_card(path: str | Path) -> ModelCard:

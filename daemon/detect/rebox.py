@@ -18,14 +18,14 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from daemon.detect.model_card import ModelError, ReboxCard, sha256_file
+from daemon.detect.model_card import ModelError, ReboxCard, verified_session
 from daemon.geometry.rbox import normalize_rbox
 
 MOVES = 3
 """The network's first outputs, the ones applied: along, across, angle (then log length, log width)."""
 
 
-def _axes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def box_axes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each box's long-axis and short-axis unit vectors in pixels (N, 2), as in :func:`rbox_to_corners`."""
     a = np.deg2rad(boxes[:, 4])
     return np.stack([np.cos(a), -np.sin(a)], 1), np.stack([np.sin(a), np.cos(a)], 1)
@@ -34,7 +34,7 @@ def _axes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def crop_transforms(boxes: np.ndarray, card: ReboxCard) -> np.ndarray:
     """Affine maps (N, 2, 3) from crop pixels to ROI pixels: crop x along each box's axis, centred on it."""
     b = np.asarray(boxes, np.float64).reshape(-1, 5)
-    u, v = _axes(b)
+    u, v = box_axes(b)
     s = (card.span * b[:, 2] / card.crop_length_px)[:, None]
     u, v = u * s, v * s
     t = b[:, :2] - u * (card.crop_length_px - 1) / 2 - v * (card.crop_width_px - 1) / 2
@@ -63,7 +63,7 @@ def _wrap90(deg: np.ndarray) -> np.ndarray:
 def encode(boxes: np.ndarray, truth: np.ndarray, card: ReboxCard) -> np.ndarray:
     """The offsets (N, 3) that move and turn each box onto its truth, in the network's units (the first
     :data:`MOVES` of its outputs)."""
-    u, v = _axes(boxes)
+    u, v = box_axes(boxes)
     d = truth[:, :2] - boxes[:, :2]
     length = boxes[:, 2]
     t = np.c_[(d * u).sum(1) / length, (d * v).sum(1) / length, _wrap90(truth[:, 4] - boxes[:, 4])]
@@ -74,7 +74,7 @@ def decode(boxes: np.ndarray, offsets: np.ndarray, card: ReboxCard) -> np.ndarra
     """The boxes (N, 5) moved and turned by the offsets (N, ≥ 3; the first 3 count): the inverse of
     :func:`encode`."""
     t = np.asarray(offsets, np.float64)[:, :MOVES] * np.asarray(card.scales[:MOVES])
-    u, v = _axes(boxes)
+    u, v = box_axes(boxes)
     out = np.array(boxes, np.float64)
     out[:, :2] += u * (t[:, 0] * out[:, 2])[:, None] + v * (t[:, 1] * out[:, 2])[:, None]
     out[:, 4] += t[:, 2]
@@ -89,14 +89,7 @@ class Reboxer:
         self.path = folder / card.file
         if not self.path.is_file():
             raise ModelError(f"{self.path}: second-stage (rebox) model file missing")
-        digest = sha256_file(self.path)
-        if digest != card.sha256:
-            raise ModelError(f"{self.path}: sha256 {digest[:12]}… does not match the card's rebox.sha256 "
-                             f"({card.sha256[:12]}…): corrupt or replaced model")
-        try:
-            self.session = ort.InferenceSession(str(self.path), session_options, providers=["CPUExecutionProvider"])
-        except Exception as e:  # ORT raises its own exception types for unreadable graphs
-            raise ModelError(f"{self.path}: ONNX Runtime cannot load it ({e})") from None
+        self.session = verified_session(self.path, card.sha256, session_options, "the card's rebox.sha256")
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         want = [4, card.crop_width_px, card.crop_length_px]
         if len(inputs) != 1 or list(inputs[0].shape)[1:] != want or list(outputs[0].shape)[1:] != [len(card.scales)]:

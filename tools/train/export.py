@@ -53,7 +53,8 @@ def export_onnx(model: DRBoxNet, path: Path, size: int) -> None:
 
 
 def export_rebox_onnx(model: ReboxNet, path: Path, card: ReboxCard) -> None:
-    """Write the second stage's fp32 graph: input ``crops`` (N, 4, W, L), output ``offsets`` (N, 3)."""
+    """Write the second stage's fp32 graph: input ``crops`` (N, 4, W, L), output ``offsets`` (N, len(scales)): the
+    moves, then the learnt log sizes."""
     _write_onnx(model, torch.zeros(1, 4, card.crop_width_px, card.crop_length_px), path, ["crops"], ["offsets"],
                 {"crops": {0: "n"}, "offsets": {0: "n"}})
 

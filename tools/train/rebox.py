@@ -10,7 +10,6 @@ evaluation counts.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,11 +23,12 @@ from tqdm import tqdm
 
 from daemon.atomic import write_json_atomic
 from daemon.detect.model_card import ReboxCard
-from daemon.detect.rebox import MOVES, box_crops, encode
+from daemon.detect.rebox import MOVES, box_axes, box_crops, encode
 from daemon.geometry.iou import ariou180_matrix
 from tools.plots import line_plot
 from tools.train.data import RoiSample, height_noise, load_datasets, photometric
 from tools.train.network import HEIGHT_MEAN_MM, HEIGHT_STD_MM, INPUT_MEAN, INPUT_STD, conv_bn
+from tools.train.trainer import save_checkpoint
 
 MIN_VISIBLE = 0.2
 """Parts less visible than this get no boxes drawn around them."""
@@ -107,8 +107,7 @@ def draw_boxes(rng: np.random.Generator, truth: np.ndarray) -> np.ndarray:
     along = np.where(rng.random(n) < 0.5, rng.uniform(-0.25, 0.25, n), rng.normal(0.0, 0.03, n)) * length
     across = np.where(rng.random(n) < 0.8, rng.normal(0.0, 0.015, n), rng.normal(0.0, 0.06, n)) * length
     turn = np.where(rng.random(n) < 0.6, rng.normal(0.0, 2.0, n), rng.uniform(-15.0, 15.0, n))
-    a = np.deg2rad(truth[:, 4])
-    u, v = np.stack([np.cos(a), -np.sin(a)], 1), np.stack([np.sin(a), np.cos(a)], 1)
+    u, v = box_axes(truth)
     out = truth.copy()
     out[:, :2] += u * along[:, None] + v * across[:, None]
     out[:, 2] *= np.exp(rng.normal(0.0, 0.08, n))
@@ -217,9 +216,7 @@ def train_rebox(cfg: ReboxConfig, card: ReboxCard | None = None) -> Path:
                             along=f"{err[0]:.4f}")
     payload = {"model": model.state_dict(), "card": asdict(card), "config": asdict(cfg), "history": history,
                "train_seconds": time.monotonic() - began}
-    tmp = out / "rebox.pt.tmp"
-    torch.save(payload, tmp)
-    os.replace(tmp, out / "rebox.pt")
+    save_checkpoint(out / "rebox.pt", payload)
     write_json_atomic(out / "history.json", history)
     steps = [h["step"] for h in history]
     line_plot({"train": (steps, [h["train_loss"] for h in history]),

@@ -140,7 +140,8 @@ def plot_learning_curves(history: list[EpochStats], out_png: Path) -> None:
               ylabel="loss per positive", legend="upper right")
 
 
-def _save(path: Path, payload: dict[str, Any]) -> None:
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """``torch.save`` to a temporary file, then renamed over ``path``: readers see the old or the whole new one."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -216,9 +217,9 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
                    "classes": classes, "priors": asdict(cfg.priors), "backbone": cfg.backbone, "width": cfg.width,
                    "in_channels": model.in_channels,
                    "config": asdict(cfg), "gflops": gflops, "train_seconds": time.monotonic() - began}
-        _save(out / "last.pt", payload)
+        save_checkpoint(out / "last.pt", payload)
         if improved:
-            _save(out / "best.pt", payload)
+            save_checkpoint(out / "best.pt", payload)
         plot_learning_curves(history, out / "learning_curves.png")
         write_json_atomic(out / "history.json", [asdict(h) for h in history])
         if cfg.max_minutes is not None and (time.monotonic() - began) / 60 > cfg.max_minutes:
