@@ -114,6 +114,20 @@ def test_the_second_stage_runs_in_the_detector_as_in_pytorch(tiny: dict[str, Pat
     assert len(cycle.detections) > 0 and cycle.timings_ms["infer"] > 0
 
 
+def test_a_colour_only_first_stage_takes_a_second_stage(tiny: dict[str, Path], tiny_rebox: dict[str, Path],
+                                                        tmp_path: Path) -> None:
+    """The height map goes to the second stage only: the colour network is run without it."""
+    model = _copy_model(tiny["fp32"], tmp_path / "colour")
+    assert cli(["export", "--rebox", str(tiny_rebox["checkpoint"]), "--out", str(tmp_path / "colour" / "tiny")]) == 0
+    det = Detector(model, score_threshold=1e-4)
+    assert not det.takes_height and det.needs_height
+    roi, height = _roi_and_height(tiny["data"])
+    got = det.detect(roi, height)
+    expected = det.rebox(roi, height, det.decode(*det.infer(roi)))
+    assert len(got) > 0
+    np.testing.assert_array_equal(got.boxes, expected.boxes)
+
+
 def test_runtime_refuses_a_bad_second_stage(tiny_rebox: dict[str, Path], tmp_path: Path) -> None:
     model = _copy_model(tiny_rebox["fp32"], tmp_path / "a")
     with pytest.raises(ModelError, match=r"second-stage \(rebox\) model file missing"):

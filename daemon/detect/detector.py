@@ -125,13 +125,15 @@ class Detector:
         if self.reboxer is None or not len(det):
             return det
         if height is None:
-            raise ValueError(f"{self.model_path.name}: its second stage needs the ROI height map (from depth)")
+            raise ValueError(f"{self.model_path.name}: its second stage needs the ROI height map (from depth); "
+                             "leave it out with --no-second-stage or detector.second_stage = false")
         return Detections(self.reboxer(roi, height, det.boxes), det.scores, det.class_ids)
 
     def detect(self, roi: np.ndarray, height: np.ndarray | None = None) -> Detections:
-        """Rotated boxes, scores and class ids in one ROI image (with its height map if the model takes one),
-        re-boxed by the second stage if the card has one."""
-        return self.rebox(roi, height, self.decode(*self.infer(roi, height)))
+        """Rotated boxes, scores and class ids in one ROI image (with its height map if the network or its second
+        stage takes one), re-boxed by the second stage if the card has one."""
+        first = self.decode(*self.infer(roi, height if self.takes_height else None))
+        return self.rebox(roi, height, first)
 
 
 def detector_for(d: DetectorConfig) -> Detector:
