@@ -26,7 +26,7 @@ from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, ReboxCard, card_p
 from daemon.detect.priors import PriorConfig
 from tools.train.data import RoiSample, to_tensor_layout
 from tools.train.network import DRBoxNet
-from tools.train.rebox import ReboxNet
+from tools.train.rebox import ReboxNet, checkpoint_card
 
 OPSET = 17
 INT8_WEIGHT_BITS = 7
@@ -94,7 +94,7 @@ def calibration_inputs(samples: list[RoiSample], count: int, seed: int = 0) -> l
 
 def write_rebox(model: ReboxNet, meta: dict[str, Any], path: Path) -> ReboxCard:
     """Export a trained second stage to ``path`` and return the card section that names it."""
-    crop = ReboxCard(**{**meta["card"], "scales": tuple(meta["card"]["scales"])})
+    crop = checkpoint_card(meta)
     export_rebox_onnx(model, path, crop)
     cfg = meta["config"]
     return replace(crop, file=path.name, sha256=sha256_file(path), training={

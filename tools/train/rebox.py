@@ -190,6 +190,7 @@ def train_rebox(cfg: ReboxConfig, card: ReboxCard | None = None) -> Path:
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     history: list[dict[str, Any]] = []
     began, summed, every = time.monotonic(), 0.0, max(1, cfg.steps // 12)
+    unrefined = _errors(0 * vt, vt, card).tolist()  # the drawn boxes' own errors, the baseline of every check
     print(f"training the second stage on {len(samples)} ROI images ({cfg.steps} steps of {cfg.batch_size} "
           f"boxes), validating on {len(vx)} boxes of {len(val)} images")
     loader = torch.utils.data.DataLoader(_Batches(samples, targets, cfg, card), batch_size=None, num_workers=1,
@@ -210,7 +211,7 @@ def train_rebox(cfg: ReboxConfig, card: ReboxCard | None = None) -> Path:
             done = step % every or every
             err = _errors(pred, vt, card)
             history.append({"step": step, "train_loss": summed / done, "val_loss": F.smooth_l1_loss(pred, vt).item(),
-                            "val_error": err.tolist(), "val_error_unrefined": _errors(0 * vt, vt, card).tolist()})
+                            "val_error": err.tolist(), "val_error_unrefined": unrefined})
             summed = 0.0
             bar.set_postfix(loss=f"{history[-1]['train_loss']:.3f}", val=f"{history[-1]['val_loss']:.3f}",
                             along=f"{err[0]:.4f}")
@@ -228,11 +229,15 @@ def train_rebox(cfg: ReboxConfig, card: ReboxCard | None = None) -> Path:
     return out / "rebox.pt"
 
 
+def checkpoint_card(ck: dict[str, Any]) -> ReboxCard:
+    """The crop card a ``rebox.pt`` checkpoint was trained with (no file or sha256 yet)."""
+    return ReboxCard(**{**ck["card"], "scales": tuple(ck["card"]["scales"])})
+
+
 def load_rebox(path: str | Path) -> tuple[ReboxNet, dict[str, Any]]:
     """A trained second stage and its checkpoint's metadata."""
     ck = torch.load(path, weights_only=False)
-    card = ReboxCard(**{**ck["card"], "scales": tuple(ck["card"]["scales"])})
-    model = ReboxNet(card, int(ck["config"]["width"]))
+    model = ReboxNet(checkpoint_card(ck), int(ck["config"]["width"]))
     model.load_state_dict(ck["model"])
     model.eval()
     return model, ck
