@@ -1,11 +1,11 @@
 """One perception cycle, the same for the daemon, ``binpick eval`` and ``binpick bench``.
 
-markers → ROI (homography, board pose) → warp (colour, and the height map for a model that takes it) → network
-→ decode + NMS → second stage (each box re-boxed from its own crop, if the model card has one) → edge angle
-refinement → back to the image (paper Eq. 8) → pose of every detection, and each
-box moved along its part to where the pose's depth put the part's middle; each stage timed. With a
-commissioning baseline the markers are also checked for drift: moved markers, or fewer than two agreeing, stop
-the cycle before detection; hidden markers with the visible ones agreeing use the baseline's homography.
+markers → ROI (homography, board pose) → warp (colour, and the height map where the network or its second stage
+takes it) → network → decode + NMS → second stage (each box re-boxed from its own crop, if the model card has
+one) → edge angle refinement → back to the image (paper Eq. 8) → pose of every detection, and each box moved
+along its part to where the pose's depth put the part's middle; each stage timed. With a commissioning baseline
+the markers are also checked for drift: moved markers, or fewer than two agreeing, stop the cycle before
+detection; hidden markers with the visible ones agreeing use the baseline's homography.
 """
 
 from __future__ import annotations
