@@ -177,6 +177,13 @@ def test_export_writes_both_stages_at_once(tiny_height: dict[str, Path], tiny_re
     assert cli(["export", "--rebox", str(tiny_rebox["checkpoint"]), "--out", str(tmp_path / "none" / "m")]) == 1
     assert "no model card at" in capsys.readouterr().err
     assert cli(["export", "--out", str(out)]) == 2
+    before = {p.name: p.read_bytes() for p in out.parent.iterdir()}
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert cli(["export", "--rebox", str(tmp_path / "bad.pt"), "--out", str(out)]) == 1
+    assert "--rebox" in (err := capsys.readouterr().err) and "not a readable second-stage checkpoint" in err
+    assert cli(["export", "--checkpoint", str(tiny_rebox["checkpoint"]), "--out", str(out)]) == 1  # the wrong kind
+    assert "not a readable training checkpoint (KeyError" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before  # nothing written
 
 
 def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str, Path],

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from daemon.detect.model_card import ModelError, ReboxCard, card_path, load_card, threshold_problem, write_card
 
@@ -51,15 +52,25 @@ def main(args: argparse.Namespace) -> int:
     except ImportError as e:
         print(f"error: export needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
         return 1
-    for given in (args.checkpoint, args.rebox):
-        if given is not None and not Path(given).is_file():
+    loaded: dict[str, Any] = {}
+    for flag, kind, given, load in (("checkpoint", "training", args.checkpoint, load_checkpoint),
+                                    ("rebox", "second-stage", args.rebox, load_rebox)):
+        if given is None:
+            continue
+        if not Path(given).is_file():
             print(f"error: {given}: checkpoint not found", file=sys.stderr)
+            return 1
+        try:
+            loaded[flag] = load(Path(given))
+        except Exception as e:  # torch.load and the checkpoint's keys fail in many ways on a file that is not one
+            print(f"error: --{flag} {given}: not a readable {kind} checkpoint ({type(e).__name__}: {e})",
+                  file=sys.stderr)
             return 1
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def export_rebox() -> ReboxCard:
-        return write_rebox(*load_rebox(args.rebox), out.with_name(out.name + ".rebox.onnx"))
+        return write_rebox(*loaded["rebox"], out.with_name(out.name + ".rebox.onnx"))
 
     if args.checkpoint is None:
         return _add_rebox(out, export_rebox)
@@ -67,7 +78,7 @@ def main(args: argparse.Namespace) -> int:
     if args.rebox:
         rebox = export_rebox()
         print(f"wrote {rebox.file} (second stage)")
-    model, meta = load_checkpoint(Path(args.checkpoint))
+    model, meta = loaded["checkpoint"]
     size = int(meta["priors"]["image_size"])
     name = args.name or out.name
     fp32 = out.with_suffix(".onnx")
