@@ -60,7 +60,12 @@ END_LENGTH_TOLERANCE_MM = 12.0
 """Ends found in the depth are used only if their distance is the box's length within this (else the split
 found was the edge of something else)."""
 MIN_END_SAMPLES = 3
-"""Depth samples needed on each side of an end's split."""
+"""Depth samples needed on each side of an end's split; as many lower ones in a row are a gap in the part."""
+REACH_BAND_MM = 4.0
+"""How near its fitted top a sample must lie to show that a part reaches there (:func:`reach`): within half a
+thickness lies the pen beneath it too (session 21, after the gap rule of :func:`find_end`: second / third /
+fourth validation sets 1.064 / 1.043 / 1.065 → 1.046 / 1.038 / 1.053 mm, matches > 15 mm off 3 / 3 / 3 → 2 / 3 / 2;
+3 mm 1.047 / 1.049 / 1.054, 5 mm 1.064 / 1.042 / 1.050)."""
 END_GAP_MM = 1.0
 """A part ends at most this far past its last depth sample (about half the samples' spacing): a wider stretch
 without depth there is the stereo camera's shadow past the end, not the part (second validation set: position
@@ -281,7 +286,12 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
 
     Samples within half a thickness of the top are on the part, those lower are past its end. The end is the
     split that leaves the most samples on the right side of it (at least 85 %, at least three on each side),
-    halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part.
+    halfway between the samples either side of it but at most ``END_GAP_MM`` past the last one on the part, and
+    not past the first gap (``MIN_END_SAMPLES`` lower samples in a row after one on the part), and the samples
+    beyond that gap do not count: what lies at the part's height there is another part lying end to end with it
+    (session 21: second / third / fourth validation sets 1.094 / 1.073 / 1.104 → 1.064 / 1.043 / 1.065 mm, AP11 at
+    ArIoU 0.9 of the third and fourth 0.853 / 0.799 → 0.865 / 0.836; with the gap only as a limit on the split,
+    1.073 / 1.073 / 1.103 mm).
     Fewer than three samples past the split will do where the next sample (searched beyond the window too) is at
     least ``SHADOW_MM`` away: a shadow. An end covered by a higher object (:func:`end_covered`) is not seen. The
     split is met in board millimetres, so a part's end face, seen obliquely, lies at the end and not beyond it.
@@ -297,6 +307,14 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     # a split after sample j places correctly the samples on the part up to j and the lower ones after it:
     # the count of lower ones plus the running sum of +1 (on the part), −1 (lower), 0 (above)
     right = np.cumsum(1 - 2 * below - above) + np.count_nonzero(below)
+    on = np.flatnonzero(~below & ~above)
+    if len(on) == 0:
+        return None
+    gaps = lower_runs(below)
+    gaps = gaps[gaps > on[0]]
+    if len(gaps):  # the part does not go on past a gap: what lies beyond it is not its own
+        n = gaps[0] + MIN_END_SAMPLES
+        s, dh, right = s[:n], dh[:n], right[:n]
     j = int(np.argmax(right))
     k = j + 1
     if k < MIN_END_SAMPLES or right[j] < 0.85 * len(s):
@@ -311,19 +329,24 @@ def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_
     return float(min(0.5 * (s[k - 1] + after), s[k - 1] + END_GAP_MM))
 
 
+def lower_runs(below: np.ndarray) -> np.ndarray:
+    """Where (indices into samples sorted along the axis) ``MIN_END_SAMPLES`` samples in a row lie lower than
+    the part (``below``, bool): a gap in it."""
+    runs = np.convolve(below.astype(np.int64), np.ones(MIN_END_SAMPLES, np.int64), "valid")  # lower ones from i on
+    return np.flatnonzero(runs == MIN_END_SAMPLES)
+
+
 def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
-    """How far (≥ 0) along s > 0 the part certainly extends: its farthest sample on the part (samples as in
-    :func:`find_end`) before ``MIN_END_SAMPLES`` lower ones in a row. Stretches under higher objects or without
-    depth do not stop it: the part goes on under them."""
+    """How far (≥ 0) along s > 0 the part certainly extends: its farthest sample within ``REACH_BAND_MM`` of its
+    top (heights relative to it, as in :func:`find_end`) before the first gap (:func:`lower_runs`). Stretches
+    under higher objects or without depth do not stop it: the part goes on under them."""
     ahead = s_mm > 0
     if not ahead.any():
         return 0.0
     order = np.argsort(s_mm[ahead])
     s, dh = s_mm[ahead][order], dh_mm[ahead][order]
-    below = (dh < -thickness_mm / 2).astype(np.int64)
-    runs = np.convolve(below, np.ones(MIN_END_SAMPLES, np.int64), "valid")  # runs[i]: lower ones from i on
-    stop = np.flatnonzero(runs == MIN_END_SAMPLES)
-    on = np.flatnonzero(np.abs(dh[:stop[0] if len(stop) else len(s)]) <= thickness_mm / 2)
+    stop = lower_runs(dh < -thickness_mm / 2)
+    on = np.flatnonzero(np.abs(dh[:stop[0] if len(stop) else len(s)]) <= REACH_BAND_MM)
     return float(s[on[-1]]) if len(on) else 0.0
 
 

@@ -333,6 +333,26 @@ def test_an_end_next_to_a_depth_shadow_is_at_the_last_sample_on_the_part() -> No
     assert find_end(s, dh, 15.0, 62.0) == pytest.approx(0.5 * (s[s < 64].max() + s[s >= 64].min()))
 
 
+def test_an_end_before_a_gap_is_not_beyond_the_part_lying_end_to_end_with_it() -> None:
+    """The part ends at 63 mm; after a gap of lower samples another part lies end to end with it at the same
+    height, to 79 mm. The end is at the gap (63.5 mm), not past the other part, where without the gap rule the
+    split that classifies the most samples lay (79.5 mm)."""
+    s = np.arange(43.0, 83.0, 1.0)
+    dh = np.select([s < 64.0, s < 67.0, s < 80.0], [0.0, -12.0, 0.0], -12.0)
+    assert find_end(s, dh, 15.0, 63.0) == pytest.approx(63.5)
+    no_gap = np.where((s >= 64.0) & (s < 67.0), 0.0, dh)  # one part to 79 mm
+    assert find_end(s, no_gap, 15.0, 63.0) == pytest.approx(79.5)
+
+
+def test_a_lower_part_beneath_does_not_extend_the_reach() -> None:
+    """Past a higher part lying across it (30–60 mm), samples 6.5 mm below the part's top: the pen it lies on,
+    not its own top, so the part reaches 30 mm; the same samples at its top reach 70 mm."""
+    s = np.arange(1.0, 71.0, 1.0)
+    dh = np.select([s < 30.0, s < 60.0], [0.0, 20.0], -6.5)
+    assert reach(s, dh, 15.0) == pytest.approx(29.0)
+    assert reach(s, np.where(s >= 60.0, 0.0, dh), 15.0) == pytest.approx(70.0)
+
+
 def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
     """A box whose strip has depth behind its middle only (the rest off the image or under other boxes): the
     part reaches nowhere ahead, and the pose goes on (this once raised mid-cycle)."""
