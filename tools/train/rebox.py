@@ -236,7 +236,7 @@ def checkpoint_card(ck: dict[str, Any]) -> ReboxCard:
 
 def load_rebox(path: str | Path) -> tuple[ReboxNet, dict[str, Any]]:
     """A trained second stage and its checkpoint's metadata."""
-    ck = torch.load(path, weights_only=False)
+    ck = torch.load(path, weights_only=False, map_location="cpu")
     model = ReboxNet(checkpoint_card(ck), int(ck["config"]["width"]))
     model.load_state_dict(ck["model"])
     model.eval()

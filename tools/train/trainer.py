@@ -171,7 +171,7 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     history: list[EpochStats] = []
     start_epoch, best_ap = 1, -1.0
     if resume:
-        ck = torch.load(resume, weights_only=False)
+        ck = torch.load(resume, weights_only=False, map_location="cpu")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
