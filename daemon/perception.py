@@ -112,7 +112,14 @@ class Perception:
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
             det, poses = self._off_the_floor(det, poses)
-            det = replace(det, boxes=self._centred_on_poses(det.boxes, poses, view, K))
+            centred = self._centred_on_poses(det.boxes, poses, view, K)
+            unsure = det.scores <= self.detector.sure_score
+            if unsure.any():  # posed again with the sure parts' depth hidden where they lie (the daemon has none)
+                again = self._poses(det, view, depth, K, occluder_boxes=centred)
+                poses = [again[k] if unsure[k] else p for k, p in enumerate(poses)]
+                det, poses = self._off_the_floor(det, poses)
+                centred = self._centred_on_poses(det.boxes, poses, view, K)
+            det = replace(det, boxes=centred)
         t7 = time.perf_counter()
         # the second stage is network inference: it counts in "infer" (FORMATS.md §4 names the stages)
         timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2 + t5 - t4) * 1e3,
@@ -151,7 +158,10 @@ class Perception:
         out[measured[own], 2] = seen[own, 2]
         return out
 
-    def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray) -> list[Pose]:
+    def _poses(self, det: Detections, view: RoiView, depth: np.ndarray, K: np.ndarray,
+               occluder_boxes: np.ndarray | None = None) -> list[Pose]:
+        """The detections' poses; with ``metric``, the sure ones' depth hidden where they (or ``occluder_boxes``,
+        one per detection) lie over others."""
         H_inv = np.linalg.inv(view.H)
         assert view.pose is not None
         if self.pose_method == "paper":
@@ -159,4 +169,4 @@ class Perception:
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
         return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
                             part_thickness_mm=self.part_thickness_mm, part_length_mm=self.part_length_mm,
-                            occluders=det.scores > self.detector.sure_score)
+                            occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes)

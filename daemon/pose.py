@@ -336,18 +336,21 @@ def lower_runs(below: np.ndarray) -> np.ndarray:
     return np.flatnonzero(runs == MIN_END_SAMPLES)
 
 
-def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> float:
-    """How far (≥ 0) along s > 0 the part certainly extends: its farthest sample within ``REACH_BAND_MM`` of its
-    top (heights relative to it, as in :func:`find_end`) before the first gap (:func:`lower_runs`). Stretches
-    under higher objects or without depth do not stop it: the part goes on under them."""
+def reach(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float) -> tuple[float, float]:
+    """How far (≥ 0) along s > 0 the part certainly extends, and how far it can. The first: its farthest sample
+    within ``REACH_BAND_MM`` of its top (heights relative to it, as in :func:`find_end`) before the first gap
+    (:func:`lower_runs`); stretches under higher objects or without depth do not stop it: the part goes on under
+    them. The second: where the first gap after a sample on it begins (infinite: the part is not seen to end)."""
     ahead = s_mm > 0
     if not ahead.any():
-        return 0.0
+        return 0.0, math.inf
     order = np.argsort(s_mm[ahead])
     s, dh = s_mm[ahead][order], dh_mm[ahead][order]
-    stop = lower_runs(dh < -thickness_mm / 2)
-    on = np.flatnonzero(np.abs(dh[:stop[0] if len(stop) else len(s)]) <= REACH_BAND_MM)
-    return float(s[on[-1]]) if len(on) else 0.0
+    on = np.abs(dh) <= REACH_BAND_MM
+    gaps = lower_runs(dh < -thickness_mm / 2)
+    last = np.flatnonzero(on[:gaps[0] if len(gaps) else len(s)])
+    after = gaps[gaps > np.argmax(on)] if on.any() else gaps[:0]
+    return (float(s[last[-1]]) if len(last) else 0.0), (float(s[after[0]]) if len(after) else math.inf)
 
 
 class Middle(NamedTuple):
@@ -371,7 +374,11 @@ def middle_offset(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, box_
     - One end seen, the other under a higher object: half the part's length from the end seen. The network only
       guesses where a hidden end is (boxes 10–20 px off along such pens).
     - No end seen: the box's middle, moved just enough that the part, ``part_length_mm`` long, still covers all
-      of its own depth on both sides (:func:`reach`), unless that depth reaches farther than the part is long.
+      of its own depth on both sides and ends before a gap in it on either side (:func:`reach`: a box more than
+      the end search off along its part has the part's end outside that search), unless that depth reaches
+      farther than the part is long (session 21, the gaps: second / third / fourth validation sets 1.046 / 1.038
+      / 1.053 → 1.042 / 1.016 / 1.054 mm, the third's worst 32.8 → 25.4 mm; the test set's worst, 25.5 mm, went
+      to 1.1 mm).
     - One end seen and neither of the above: the other end looked for a part's length from it, also in the
       samples past the strip (``past``, fetched only then); both, about a part's length apart, put the middle
       between them.
@@ -431,9 +438,10 @@ def _offset_without_both_ends(s_mm: np.ndarray, dh_mm: np.ndarray, plus: float |
         offset = plus - length / 2 if end_covered(-s, dh, thickness_mm, box_length_mm / 2) else None
     elif minus is not None:
         offset = length / 2 - minus if end_covered(s, dh, thickness_mm, box_length_mm / 2) else None
-    else:
-        lowest = reach(s_mm, dh_mm, thickness_mm) - length / 2
-        highest = length / 2 - reach(-s_mm, dh_mm, thickness_mm)
+    else:  # the part covers its own depth on both sides and ends before a gap on either
+        (ahead, ahead_gap), (behind, behind_gap) = reach(s_mm, dh_mm, thickness_mm), reach(-s_mm, dh_mm, thickness_mm)
+        lowest = max(ahead, length - behind_gap) - length / 2
+        highest = length / 2 - max(behind, length - ahead_gap)
         if lowest > highest + EXTENT_TOLERANCE_MM:
             return None
         offset = 0.5 * (lowest + highest) if lowest > highest else min(max(0.0, lowest), highest)
@@ -621,7 +629,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
                  fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float = 0.0,
-                 occluders: np.ndarray | None = None) -> list[Pose]:
+                 occluders: np.ndarray | None = None, occluder_boxes: np.ndarray | None = None) -> list[Pose]:
     """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
 
     Where two boxes overlap, the depth belongs to the upper object. Which one that is follows from each box's
@@ -630,11 +638,12 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     thickness higher lies on top. Pixels shared with a lower neighbour stay in (this object is on top there),
     so a pen in a pile keeps its own surface and never takes the height of the pen across it. ``occluders``
     (N,) bool marks the boxes that may cover others (None: all), so that an unsure detection cannot hide a sure
-    one's depth.
+    one's depth; ``occluder_boxes`` (N, 5) where they cover it (None: the boxes themselves), e.g. the boxes
+    centred on their parts by a first pass.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
     cover = np.ones(len(boxes), bool) if occluders is None else np.asarray(occluders, bool)
-    quads = outlines_px(H_inv, boxes)
+    quads = outlines_px(H_inv, boxes if occluder_boxes is None else np.asarray(occluder_boxes, np.float64))
     K_inv = np.linalg.inv(K)
     others = [[j for j in np.flatnonzero(cover) if j != k] for k in range(len(boxes))]
     patches = _patches(boxes, H_inv, depth_mm, [[quads[j] for j in o] for o in others])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -86,6 +87,26 @@ def test_pen_across_another_keeps_each_its_own_height() -> None:
     lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0,
                                 occluders=np.array([True, False]))
     assert lower.position_mm[2] > 25.0 and upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
+
+
+def test_the_depth_of_a_pen_on_top_is_hidden_where_the_pen_lies_not_where_its_box_was() -> None:
+    """The upper pen's box is 18 px off along it: over the stretch it leaves out, the lower pen takes the upper
+    one's height; hidden where the upper pen lies (its box centred by a first pass), the lower pen keeps its own."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    pens = np.array([[150.0, 150.0, 70.0, 18.0, 0.0], [165.0, 151.0, 70.0, 22.0, 6.0]])  # lower, upper
+    depth = _flat_depth(pose, 0.0)
+    for b, h in zip(pens, (20.0, 35.0), strict=True):
+        mask = np.zeros(depth.shape, np.uint8)
+        cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, b[None])[0]).astype(np.int32), 1)
+        depth[mask > 0] = pose.t[2] - h
+    boxes = pens.copy()
+    boxes[1, 0] += 18.0  # the upper pen's box
+    lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
+    assert lower.position_mm[2] > 25.0 and upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
+    lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0,
+                                occluder_boxes=pens)
+    assert lower.position_mm[2] == pytest.approx(20.0, abs=0.6) and upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
 
 
 def test_a_pen_covered_by_a_higher_and_over_a_lower_neighbour_keeps_its_height() -> None:
@@ -349,8 +370,20 @@ def test_a_lower_part_beneath_does_not_extend_the_reach() -> None:
     not its own top, so the part reaches 30 mm; the same samples at its top reach 70 mm."""
     s = np.arange(1.0, 71.0, 1.0)
     dh = np.select([s < 30.0, s < 60.0], [0.0, 20.0], -6.5)
-    assert reach(s, dh, 15.0) == pytest.approx(29.0)
-    assert reach(s, np.where(s >= 60.0, 0.0, dh), 15.0) == pytest.approx(70.0)
+    assert reach(s, dh, 15.0) == (pytest.approx(29.0), math.inf)
+    assert reach(s, np.where(s >= 60.0, 0.0, dh), 15.0) == (pytest.approx(70.0), math.inf)
+
+
+def test_a_part_ends_before_a_gap_even_far_from_its_box_end() -> None:
+    """A box 133 mm long, 26 mm off along a 128 mm part: the depth drops 15 mm at −38 mm (the part's end, past
+    the end search's window) and a higher part lies over it from 30 mm on. The part reaches from −38 mm to at
+    least 30 mm and cannot go on past the drop, so its middle is 25.5–26 mm ahead, not the box's."""
+    s = np.arange(-80.0, 80.0, 0.5)
+    dh = np.select([s < -38.0, s <= 30.0], [-15.0, 0.0], 20.0)
+    assert reach(-s, dh, 15.0) == (pytest.approx(38.0), pytest.approx(38.5))
+    assert middle_offset(s, dh, 15.0, 133.0, 128.0) == (pytest.approx(25.5), (), 0.0)
+    no_drop = np.where(s < -38.0, 20.0, dh)  # a higher part over both ends: the box's middle fits
+    assert middle_offset(s, no_drop, 15.0, 133.0, 128.0) == (0.0, (), 0.0)
 
 
 def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
@@ -358,7 +391,7 @@ def test_depth_on_one_side_of_the_box_middle_only_is_no_error() -> None:
     part reaches nowhere ahead, and the pose goes on (this once raised mid-cycle)."""
     s, dh = _profile((-63.0, 71.0), (-15.0, -15.0))
     behind = s < 0
-    assert reach(s[behind], dh[behind], 15.0) == 0.0
+    assert reach(s[behind], dh[behind], 15.0) == (0.0, math.inf)
     placed = middle_offset(s[behind], dh[behind], 15.0, 134.0, 130.0)
     assert placed is None or abs(placed.offset) < 70.0
 
