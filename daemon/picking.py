@@ -1,9 +1,9 @@
 """Pick selection (pipeline step 6): which detected objects the robot may pick, and in which order.
 
 An object is pickable when its score is high enough (and its depth was measured, if so configured), its pick
-point lies inside the bin, it is not on the avoid list (recently reported as a failed pick), and both fingers
-of the gripper have room to go down beside it: the depth under each finger's footprint lies below the
-fingertips.
+point lies inside the bin, it is not on the avoid list (recently reported as a failed pick), both fingers
+of the gripper have room to go down beside it (the depth under each finger's footprint lies below the
+fingertips), and no surer detection is the same part (:func:`same_part`).
 The outcome distinguishes *picks available*, *objects seen but none pickable* and *bin empty*.
 """
 
@@ -22,6 +22,12 @@ from daemon.markers import BoardPose
 from daemon.pose import Pose
 
 Order = Literal["highest", "score", "nearest"]
+
+SAME_PART_MM, SAME_PART_DEG = 10.0, 10.0
+"""Two pick points this close (3D), with yaws this alike, are one part detected twice: a box over a stack that the
+pose centred on the upper part, as another box already was. Session 21, int8, sure detections of the test and
+three validation sets: 25 such pairs in 1200 frames, each on one pen (0.2–9.9 mm, 0.1–9.8° apart). Crossing
+parts differ in yaw, stacked ones in height."""
 
 
 class Outcome(enum.Enum):
@@ -154,6 +160,12 @@ def has_clearance(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: B
     return True
 
 
+def same_part(a: Pose, b: Pose) -> bool:
+    """Whether two poses are one part's (``SAME_PART_MM``, ``SAME_PART_DEG``)."""
+    turn = abs((a.yaw_deg - b.yaw_deg + 90.0) % 180.0 - 90.0)
+    return bool(np.linalg.norm(np.subtract(a.position_mm, b.position_mm)) < SAME_PART_MM and turn < SAME_PART_DEG)
+
+
 def select_picks(candidates: Sequence[Candidate], rules: PickRules, *, depth_mm: np.ndarray, K: np.ndarray,
                  board_pose: BoardPose, avoid: AvoidList | None = None) -> Selection:
     """Filter and order the candidates; see the module docstring for the rules."""
@@ -176,6 +188,13 @@ def select_picks(candidates: Sequence[Candidate], rules: PickRules, *, depth_mm:
             rejected[c.index] = "clearance"
         else:
             ok.append(c)
+    kept: list[Candidate] = []
+    for c in sorted(ok, key=lambda c: -c.score):  # of one part seen twice, the surer detection
+        if any(same_part(c.pose, k.pose) for k in kept):
+            rejected[c.index] = "same_part"
+        else:
+            kept.append(c)
+    ok = kept
     if rules.order == "highest":
         ok.sort(key=lambda c: (-c.pose.position_mm[2], -c.score))
     elif rules.order == "score":

@@ -43,6 +43,18 @@ def test_bin_polygon_and_low_confidence_filters() -> None:
     assert select([cand(1, 275, 275, 20, low=True)], allow_low_confidence=False).rejected == {1: "depth"}
 
 
+def test_one_part_detected_twice_is_one_pick() -> None:
+    """Two boxes on one pen (pick points 3 mm apart, yaws 4° apart): the surer one is the pick. A pen crossing
+    it at the same point, or one lying under it, is another part."""
+    s = select([cand(0, 275, 275, 40, 0.7, yaw=30.0), cand(1, 277, 273, 41, 0.9, yaw=34.0)], check_clearance=False)
+    assert s.order == [1] and s.rejected == {0: "same_part"}
+    s = select([cand(0, 275, 275, 40, 0.7, yaw=30.0), cand(1, 275, 275, 40, 0.9, yaw=100.0),
+                cand(2, 275, 275, 20, 0.8, yaw=30.0)], check_clearance=False)
+    assert s.order == [1, 0, 2] and s.rejected == {}
+    assert select([cand(0, 275, 275, 40, yaw=179.0), cand(1, 276, 275, 40, 0.8, yaw=2.0)],
+                  check_clearance=False).rejected == {1: "same_part"}  # 3° apart across 0°/180°
+
+
 def test_avoid_list_blocks_nearby_picks_for_a_few_cycles() -> None:
     avoid = AvoidList(cycles=2)
     avoid.add((275.0, 275.0, 20.0))
