@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
+from daemon.geometry.rbox import axis_angle_deg
 from daemon.markers import BoardPose
 from daemon.pose import Pose
 
@@ -162,8 +163,8 @@ def has_clearance(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: B
 
 def same_part(a: Pose, b: Pose) -> bool:
     """Whether two poses are one part's (``SAME_PART_MM``, ``SAME_PART_DEG``)."""
-    turn = abs((a.yaw_deg - b.yaw_deg + 90.0) % 180.0 - 90.0)
-    return bool(np.linalg.norm(np.subtract(a.position_mm, b.position_mm)) < SAME_PART_MM and turn < SAME_PART_DEG)
+    return bool(np.linalg.norm(np.subtract(a.position_mm, b.position_mm)) < SAME_PART_MM
+                and axis_angle_deg(a.yaw_deg, b.yaw_deg) < SAME_PART_DEG)
 
 
 def select_picks(candidates: Sequence[Candidate], rules: PickRules, *, depth_mm: np.ndarray, K: np.ndarray,

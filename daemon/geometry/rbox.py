@@ -19,6 +19,12 @@ def _as_boxes(boxes: ArrayLike) -> np.ndarray:
     return b
 
 
+def axis_angle_deg(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Angle between two head/tail-free axes at angles ``a`` and ``b`` (degrees), in [0, 90]: a 180° flip is none."""
+    d = np.mod(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)), 180.0)
+    return np.minimum(d, 180.0 - d)
+
+
 def normalize_rbox(boxes: ArrayLike) -> np.ndarray:
     """Boxes with ``length >= width`` (swapping the sides turns the axis by 90°) and angles wrapped to [0, 180)."""
     b = _as_boxes(boxes)

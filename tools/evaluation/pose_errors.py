@@ -14,14 +14,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from daemon.geometry.rbox import axis_angle_deg
+
 SWAP_DEG = 45.0
 """Orientation errors above this count as a length/width swap (``swapped_90``)."""
 
 
 def orientation_error_deg(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """Angle between two head/tail-free axes in degrees, in [0, 90] (FORMATS.md §1)."""
-    d = np.mod(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)), 180.0)
-    return np.minimum(d, 180.0 - d)
+    return axis_angle_deg(a, b)
 
 
 def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float]:
