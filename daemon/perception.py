@@ -114,7 +114,7 @@ class Perception:
             det, poses = self._off_the_floor(det, poses)
             centred = self._centred_on_poses(det.boxes, poses, view, K)
             unsure = det.scores <= self.detector.sure_score
-            if unsure.any():  # posed again with the sure parts' depth hidden where they lie (the daemon has none)
+            if unsure.any():  # posed again, the sure parts' depth hidden where they lie (none at the card's threshold)
                 again = self._poses(det, view, depth, K, occluder_boxes=centred)
                 poses = [again[k] if unsure[k] else p for k, p in enumerate(poses)]
                 det, poses = self._off_the_floor(det, poses)
