@@ -57,7 +57,11 @@ class Gripper:
 class PickRules:
     """Thresholds and strategy of pick selection."""
 
-    min_score: float = 0.5
+    min_score: float = 0.6
+    """Detections below this confidence are never picked. Above the shipped model's operating threshold (0.5):
+    its scores are its expected overlap with the part, and the few picks scoring 0.5–0.6 are the far-off ones
+    (session 22, int8, default rules, the second to fourth validation sets' 1000 frames: 12 such picks, 5 of them
+    more than 15 mm from any pen, against 3 of the 1669 picks scoring more; every frame keeps a pick)."""
     allow_low_confidence: bool = True
     """Publish poses whose height came from the floor plane (depth missing), flagged; False drops them."""
     bin_polygon_mm: tuple[tuple[float, float], ...] = ()

@@ -356,3 +356,24 @@ def test_pr_plot_is_written(tmp_path: Path) -> None:
     img = cv2.imread(str(out))
     assert img.shape == (600, 800, 3)
     assert (img != 255).any(axis=2).mean() > 0.01  # axes, text and curves were drawn
+
+
+def test_picks_are_measured_against_the_nearest_labelled_part() -> None:
+    """A pick between two parts counts as far off from both; the first pick of each frame is the robot's."""
+    from daemon.picking import PickRules
+    from tools.evaluation.picks import frame_picks, picks_block
+
+    parts, yaws = [[100.0, 100.0, 20.0], [200.0, 100.0, 20.0]], [0.0, 90.0]
+    on_second = frame_picks([[203.0, 104.0, 20.0], [100.0, 100.0, 20.0]], [80.0, 175.0], parts, yaws)
+    assert on_second.position_error_mm == pytest.approx([5.0, 0.0])
+    assert on_second.orientation_error_deg == pytest.approx([10.0, 5.0])
+    between = frame_picks([[150.0, 100.0, 20.0]], [0.0], parts, yaws)  # 50 mm from either
+    nothing_labelled = frame_picks([[1.0, 2.0, 3.0]], [0.0], np.zeros((0, 3)), np.zeros(0))
+    no_pick = frame_picks(np.zeros((0, 3)), np.zeros(0), parts, yaws)
+    block = picks_block([on_second, between, nothing_labelled, no_pick], PickRules(min_score=0.7))
+    assert block["rules"]["min_score"] == 0.7 and block["frames"] == 4 and block["frames_with_pick"] == 3
+    assert block["first"]["position_error_mm"] == pytest.approx({"mean": 27.5, "median": 27.5, "max": 50.0})
+    assert block["first"]["over_15_mm"] == 2  # the pick between the parts, the pick of nothing
+    assert block["all"]["picks"] == 4 and block["all"]["over_15_mm"] == 2
+    assert block["all"]["position_error_mm"]["mean"] == pytest.approx(55.0 / 3)
+    json.dumps(block, allow_nan=False)  # no infinity reaches the JSON

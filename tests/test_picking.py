@@ -29,6 +29,12 @@ def test_outcomes_distinguish_empty_from_nothing_pickable() -> None:
     assert select([cand(0, 275, 275, 25)]).outcome is Outcome.PICKS_AVAILABLE
 
 
+def test_default_rules_leave_boxes_just_above_the_detection_threshold_unpicked() -> None:
+    """The shipped card keeps detections from 0.5; picks need 0.6 by default (few, and often far off, below)."""
+    s = select([cand(0, 275, 275, 25, score=0.55), cand(1, 300, 300, 25, score=0.65)], check_clearance=False)
+    assert s.order == [1] and s.rejected == {0: "score"}
+
+
 def test_ordering_strategies() -> None:
     cands = [cand(0, 200, 200, 20, 0.95), cand(1, 300, 300, 40, 0.7), cand(2, 350, 260, 30, 0.8)]
     assert select(cands, check_clearance=False).order == [1, 2, 0]

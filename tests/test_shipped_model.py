@@ -177,6 +177,32 @@ def test_eval_lists_and_draws_the_largest_position_errors(tmp_path: Path) -> Non
     assert {p.name for p in plots.glob("worst_*.png")} == {f"worst_{w['frame']}.png" for w in worst}
 
 
+def test_eval_reports_the_picks_the_daemon_would_offer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``binpick eval``: the picks the daemon would offer lie on pens; ``--config`` takes the rules of a daemon
+    configuration, and a broken one is refused naming its key."""
+    import json
+
+    from tools.cli import main as cli
+
+    generate(tmp_path / "rec", 4, seed=5252, preset="paper", progress=False)
+    out, rec = tmp_path / "eval.json", str(tmp_path / "rec")
+    assert cli(["eval", "--dataset", rec, "--model", str(SHIPPED), "--json", str(out)]) == 0
+    picks = json.loads(out.read_text())["picks"]
+    assert picks["rules"]["min_score"] == 0.6 and picks["frames"] == 4 and picks["frames_with_pick"] >= 3
+    assert picks["all"]["picks"] >= picks["frames_with_pick"] and picks["all"]["over_15_mm"] == 0
+    assert picks["first"]["position_error_mm"]["max"] < 5.0
+    config = tmp_path / "cell.toml"
+    config.write_text((PROJECT_ROOT / "config" / "example.toml").read_text().replace("min_score = 0.6",
+                                                                                    "min_score = 0.99"))
+    assert cli(["eval", "--dataset", rec, "--model", str(SHIPPED), "--json", str(out), "--config", str(config)]) == 0
+    picks = json.loads(out.read_text())["picks"]
+    assert picks["rules"]["min_score"] == 0.99 and picks["frames_with_pick"] == 0 and picks["all"]["picks"] == 0
+    config.write_text(config.read_text().replace("min_score = 0.99", 'min_score = "high"'))
+    capsys.readouterr()
+    assert cli(["eval", "--dataset", rec, "--model", str(SHIPPED), "--json", str(out), "--config", str(config)]) == 2
+    assert "picking.min_score" in capsys.readouterr().err
+
+
 def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
     from tools.cli import main as cli
 

@@ -18,12 +18,15 @@ import numpy as np
 from tqdm import tqdm
 
 from daemon.annotate import GREEN, RED, WHITE, YELLOW, draw_rboxes, put_label, scale_rboxes
+from daemon.config import ConfigError, load_config
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
-from daemon.perception import Perception
+from daemon.perception import Perception, PerceptionResult
+from daemon.picking import Candidate, PickRules, select_picks
 from daemon.recording import Recording, RecordingError
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
+from tools.evaluation.picks import FramePicks, frame_picks, picks_block
 from tools.evaluation.report import (
     HardCase,
     build_report,
@@ -57,6 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-second-stage", action="store_true",
                         help="leave out the card's second stage (re-boxing), to see what it does")
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
+    parser.add_argument("--config", help="daemon configuration whose [picking] rules and [detector] "
+                                         "score_threshold the report's picks follow (default: the built-in rules "
+                                         "and the card's threshold)")
 
 
 def _figure(roi: np.ndarray, frame: EvalFrame, label: str, focus: Sequence[int] = (),
@@ -83,12 +89,25 @@ def _figure(roi: np.ndarray, frame: EvalFrame, label: str, focus: Sequence[int] 
     return img
 
 
-def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
-                      ) -> tuple[list[EvalFrame], list[str], dict[str, list[float]]]:
-    """Each labelled frame's evaluation input, its name (frame number) and the stage timings."""
+def _picks(result: PerceptionResult, rules: PickRules, operating: float, depth: np.ndarray, K: np.ndarray
+           ) -> list[int]:
+    """The detections (indices) the daemon would offer the robot, in pick order: of those it has, the ones above
+    its ``operating`` threshold (above the card's, the evaluation's boxes and poses are the daemon's)."""
+    if result.view is None or result.view.pose is None:
+        return []
+    det = result.detections
+    candidates = [Candidate(k, float(det.scores[k]), int(det.class_ids[k]), result.poses[k]) for k in range(len(det))
+                  if det.scores[k] > operating]
+    return select_picks(candidates, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
+
+
+def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path | None, rules: PickRules,
+                      operating: float) -> tuple[list[EvalFrame], list[str], dict[str, list[float]], list[FramePicks]]:
+    """Each labelled frame's evaluation input, its name (frame number), the stage timings and the errors of the
+    picks the daemon would offer."""
     rec = Recording(args.dataset)
     perception = Perception(rec.info.board, detector, pose_method=args.pose_method, dist=rec.info.camera.dist)
-    frames, timings = [], {}
+    frames, timings, picks = [], {}, []
     labelled = [i for i in rec.indices if "objects" in rec.read_meta(i)]
     for n, i in enumerate(tqdm(labelled, desc="eval", unit="frame", disable=None)):
         f = rec.read(i)
@@ -105,9 +124,11 @@ def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path 
                        det_yaw_deg=np.array([p.yaw_deg for p in result.poses], float),
                        gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float))
         frames.append(ef)
+        order = _picks(result, rules, operating, f.depth, f.K)
+        picks.append(frame_picks(ef.det_position_mm[order], ef.det_yaw_deg[order], gt_pos, ef.gt_yaw_deg))
         if plots is not None and n < args.annotate and result.roi is not None:
             cv2.imwrite(str(plots / f"detections_{i:06d}.png"), _figure(result.roi, ef, f"frame {i}"))
-    return frames, [f"{i:06d}" for i in labelled], timings
+    return frames, [f"{i:06d}" for i in labelled], timings, picks
 
 
 def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
@@ -174,16 +195,24 @@ def main(args: argparse.Namespace) -> int:
     if args.worst < 0:
         print(f"error: --worst {args.worst}: the number of worst matches to list must be 0 or more", file=sys.stderr)
         return 2
+    try:
+        config = load_config(args.config) if args.config else None
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rules = config.picking if config is not None else PickRules()
     plots = Path(args.plots) if args.plots else None
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
+    picks: list[FramePicks] = []
     try:
         detector = Detector(args.model, threads=args.threads, score_threshold=args.score_threshold,
                             nms_iou=args.nms_iou, nms_iou_unsure=args.nms_iou_unsure,
                             second_stage=not args.no_second_stage)
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         if is_recording:
-            frames, names, timings = _recording_frames(args, detector, plots)
+            operating = (config.detector.score_threshold if config is not None else 0.0) or detector.sure_score
+            frames, names, timings, picks = _recording_frames(args, detector, plots, rules, operating)
         else:
             (frames, names), timings = _rbox_frames(args, detector, plots), {}
     except (ModelError, RecordingError, ValueError) as e:
@@ -200,6 +229,8 @@ def main(args: argparse.Namespace) -> int:
     if is_recording:
         report["worst_position_errors"] = [{"frame": names[c.frame], "object": c.object, "score": round(c.score, 3),
                                             "position_error_mm": round(c.position_error_mm, 2)} for c in worst]
+    if is_recording:
+        report["picks"] = picks_block(picks, rules)
     if timings:
         report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
     write_report(args.json, report)
@@ -219,6 +250,13 @@ def main(args: argparse.Namespace) -> int:
         print(f"pose ({args.pose_method}, {pose['matched']} matched): position mean {pe['mean']:.2f} / max "
               f"{pe['max']:.2f} mm, |h| {pose['axis_abs_error_mm']['h']:.2f} mm, yaw mean {oe['mean']:.2f}°, "
               f"90° swaps {pose['swapped_90']}")
+    if is_recording:
+        pk = report["picks"]
+        first, every = pk["first"], pk["all"]
+        print(f"picks (min score {rules.min_score:g}, {rules.order} first): {pk['frames_with_pick']} of {pk['frames']} "
+              f"frames; first pick mean {first['position_error_mm']['mean']:.2f} / max "
+              f"{first['position_error_mm']['max']:.2f} mm from a pen, {first['over_15_mm']} over 15 mm; all "
+              f"{every['picks']} picks, {every['over_15_mm']} over 15 mm")
     print(f"report: {args.json}" + (f"; plots: {plots}" if plots else ""))
     if args.update_card:
         path = card_path(args.model)

@@ -25,7 +25,7 @@ def orientation_error_deg(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     return axis_angle_deg(a, b)
 
 
-def _stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float]:
+def summary_stats(values: np.ndarray, names: tuple[str, ...]) -> dict[str, float]:
     """Named summary statistics of ``values`` as plain floats, all 0.0 when there are none."""
     if values.size == 0:
         return dict.fromkeys(names, 0.0)
@@ -47,8 +47,8 @@ def pose_block(pred_position_mm: ArrayLike, pred_yaw_deg: ArrayLike, true_positi
     orientation = orientation_error_deg(pred_yaw, true_yaw)
     return {
         "matched": len(pred),
-        "position_error_mm": _stats(np.linalg.norm(diff, axis=1), ("mean", "median", "p95", "max")),
+        "position_error_mm": summary_stats(np.linalg.norm(diff, axis=1), ("mean", "median", "p95", "max")),
         "axis_abs_error_mm": {"x": float(axis[0]), "y": float(axis[1]), "h": float(axis[2])},
-        "orientation_error_deg": _stats(orientation, ("mean", "p95", "max")),
+        "orientation_error_deg": summary_stats(orientation, ("mean", "p95", "max")),
         "swapped_90": int(np.count_nonzero(orientation > SWAP_DEG)),
     }
