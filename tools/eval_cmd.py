@@ -229,7 +229,6 @@ def main(args: argparse.Namespace) -> int:
     if is_recording:
         report["worst_position_errors"] = [{"frame": names[c.frame], "object": c.object, "score": round(c.score, 3),
                                             "position_error_mm": round(c.position_error_mm, 2)} for c in worst]
-    if is_recording:
         report["picks"] = picks_block(picks, rules)
     if timings:
         report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
