@@ -46,6 +46,7 @@ def frame_picks(pick_position_mm: ArrayLike, pick_yaw_deg: ArrayLike, true_posit
 
 
 def _summary(position: np.ndarray, yaw: np.ndarray) -> dict[str, Any]:
+    """Statistics of picks' errors (picks of nothing left out) and how many picks lie farther than ``FAR_MM``."""
     finite = np.isfinite(position)
     return {"position_error_mm": summary_stats(position[finite], ("mean", "median", "max")),
             "orientation_error_deg": summary_stats(yaw[finite], ("mean", "max")),
@@ -55,14 +56,14 @@ def _summary(position: np.ndarray, yaw: np.ndarray) -> dict[str, Any]:
 def picks_block(frames: Sequence[FramePicks], rules: PickRules) -> dict[str, Any]:
     """The ``picks`` dict: the rules used, how many frames offered a pick, and the errors of each frame's first
     pick (the one the robot takes) and of all picks."""
-    first = [f for f in frames if len(f.position_error_mm)]
+    offering = [f for f in frames if len(f.position_error_mm)]
     every_position = np.concatenate([f.position_error_mm for f in frames]) if frames else np.zeros(0)
     every_yaw = np.concatenate([f.orientation_error_deg for f in frames]) if frames else np.zeros(0)
     return {
         "rules": {"min_score": rules.min_score, "order": rules.order, "check_clearance": rules.check_clearance},
         "frames": len(frames),
-        "frames_with_pick": len(first),
-        "first": _summary(np.array([f.position_error_mm[0] for f in first]),
-                          np.array([f.orientation_error_deg[0] for f in first])),
+        "frames_with_pick": len(offering),
+        "first": _summary(np.array([f.position_error_mm[0] for f in offering]),
+                          np.array([f.orientation_error_deg[0] for f in offering])),
         "all": {"picks": int(every_position.size), **_summary(every_position, every_yaw)},
     }
