@@ -17,6 +17,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from daemon.detect.postprocess import Detections
 from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
 from daemon.geometry.rbox import axis_angle_deg
 from daemon.markers import BoardPose
@@ -83,6 +84,12 @@ class Candidate:
     score: float
     class_id: int
     pose: Pose
+
+
+def candidates(detections: Detections, poses: Sequence[Pose]) -> list[Candidate]:
+    """A frame's detections with their poses (one per detection), as pick selection sees them."""
+    return [Candidate(k, float(detections.scores[k]), int(detections.class_ids[k]), poses[k])
+            for k in range(len(detections))]
 
 
 @dataclass(frozen=True)

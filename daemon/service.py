@@ -31,7 +31,7 @@ from daemon.detect.detector import detector_for
 from daemon.drift import MarkerCheck, MarkerState
 from daemon.grabber import FrameGrabber
 from daemon.perception import STAGES, Perception, PerceptionResult
-from daemon.picking import AvoidList, Candidate, Outcome, select_picks
+from daemon.picking import AvoidList, Outcome, candidates, select_picks
 from daemon.publish.handshake import Action
 from daemon.publish.modbus import ModbusPublisher
 from daemon.publish.rtde import RtdePublisher
@@ -270,9 +270,8 @@ class Service:
             self.counters.faults["no_markers"] += 1
             return State.NO_MARKERS, f"only markers {list(check.agreeing)} agree with the baseline", [], {}
         det = result.detections
-        cands = [Candidate(k, float(det.scores[k]), int(det.class_ids[k]), result.poses[k]) for k in range(len(det))]
-        sel = select_picks(cands, self.config.picking, depth_mm=depth, K=K, board_pose=result.view.pose,
-                           avoid=self.avoid)
+        sel = select_picks(candidates(det, result.poses), self.config.picking, depth_mm=depth, K=K,
+                           board_pose=result.view.pose, avoid=self.avoid)
         names = self.detector.card.classes
         targets = [Target(rank, int(det.class_ids[k]), names[int(det.class_ids[k]) - 1],
                           result.poses[k].position_mm, result.poses[k].yaw_deg, float(det.scores[k]),

@@ -23,7 +23,7 @@ from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.perception import Perception, PerceptionResult
-from daemon.picking import Candidate, PickRules, select_picks
+from daemon.picking import PickRules, candidates, select_picks
 from daemon.recording import Recording, RecordingError
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
 from tools.evaluation.picks import FramePicks, frame_picks, picks_block
@@ -95,10 +95,8 @@ def _picks(result: PerceptionResult, rules: PickRules, operating: float, depth: 
     its ``operating`` threshold (above the card's, the evaluation's boxes and poses are the daemon's)."""
     if result.view is None or result.view.pose is None:
         return []
-    det = result.detections
-    candidates = [Candidate(k, float(det.scores[k]), int(det.class_ids[k]), result.poses[k]) for k in range(len(det))
-                  if det.scores[k] > operating]
-    return select_picks(candidates, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
+    above = [c for c in candidates(result.detections, result.poses) if c.score > operating]
+    return select_picks(above, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
 
 
 def _recording_frames(args: argparse.Namespace, detector: Detector, plots: Path | None, rules: PickRules,
