@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from daemon.detect.model_card import card_path, load_card
@@ -51,3 +52,28 @@ def test_colour_dropout_needs_the_height_channel_and_a_probability(
     with pytest.raises(SystemExit):
         _train(monkeypatch, tmp_path / "none", tmp_path / "run", "--height-channel", "--colour-dropout", "1.5")
     assert "--colour-dropout: expected a number in 0 .. 1, got '1.5'" in capsys.readouterr().err
+
+
+def test_the_second_stage_makes_the_asked_share_of_its_crops_colour_blind(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from daemon.detect.model_card import ReboxCard
+    from tools.train import rebox
+    from tools.train.data import load_datasets
+
+    generate(tmp_path, 4, seed=6, preset="paper", progress=False)
+    samples = load_datasets([tmp_path], 300, with_height=True)[0]
+    targets = [rebox.stack_targets(s.boxes, s.visible) for s in samples]
+    calls = []
+
+    def black(_rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
+        calls.append(1)
+        return np.zeros_like(image)
+
+    monkeypatch.setattr(rebox, "colour_blind", black)
+    card = ReboxCard(file="rebox.onnx", sha256="")
+    for share, blind in ((0.0, 0), (1.0, 64)):
+        calls.clear()
+        x, t = rebox.crop_batch(np.random.default_rng(2), samples, targets, 64, card, colour_dropout=share)
+        assert (len(calls) >= 64) == (share == 1.0) and (len(calls) == 0) == (share == 0.0)
+        assert (x[:, :3].max(axis=(1, 2, 3)) == 0).sum() == blind
+        assert (x[:, 3] > 0).any(axis=(1, 2)).all() and len(t) == 64  # the height channel is kept

@@ -93,6 +93,17 @@ def probability(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number in 0 .. 1, got {text!r}")
     return value
 
+def prior_sizes(text: str) -> tuple[tuple[float, float], ...]:
+    """An argparse ``type``: parse ``15x15,90x90`` into ``((15, 15), (90, 90))``; each ``LxW`` with L >= W > 0."""
+    try:
+        pairs = (s.lower().split("x") for s in text.split(","))
+        sizes = tuple((float(length), float(width)) for length, width in pairs)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected sizes like 15x15,90x90, got {text!r}") from None
+    if not all(length >= width > 0 for length, width in sizes):
+        raise argparse.ArgumentTypeError(f"each size LxW needs L >= W > 0, got {text!r}")
+    return sizes
+
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the subcommand; returns the process exit code."""
@@ -117,3 +128,4 @@ def _version() -> str:
 
 if __name__ == "__main__":
     sys.exit(main())
+

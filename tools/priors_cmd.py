@@ -21,9 +21,9 @@ import numpy as np
 from tqdm import tqdm
 
 from daemon.atomic import write_json_atomic
-from daemon.detect.priors import PriorConfig, Size, make_priors, match_priors
+from daemon.detect.priors import PriorConfig, make_priors, match_priors
 from daemon.recording import Recording, RecordingError
-from tools.cli import int_at_least
+from tools.cli import int_at_least, prior_sizes
 from tools.labels.annotation import LabelError
 from tools.labels.rbox_set import read_rbox_set
 
@@ -43,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     sizes.add_argument("--preset", choices=sorted(PRESETS), default="fork",
                        help="prior sizes: the authors' fork (15x15 and 90x90 on strides 4 and 8) or the shipped "
                             "model's (default: fork)")
-    sizes.add_argument("--sizes", type=_sizes, metavar="LxW,...",
+    sizes.add_argument("--sizes", type=prior_sizes, metavar="LxW,...",
                        help="prior sizes in ROI px on every stride, e.g. 15x15,90x90 (instead of --preset)")
     parser.add_argument("--strides", type=int_at_least(1), nargs="+", metavar="S",
                         help="feature-map strides for --sizes (default: 4 8)")
@@ -135,15 +135,3 @@ def _config(args: argparse.Namespace, step: float) -> PriorConfig:
         return PRESETS[args.preset](angle_step_deg=step)
     strides = tuple(args.strides or (4, 8))
     return PriorConfig(strides=strides, sizes=(args.sizes,) * len(strides), angle_step_deg=step)
-
-
-def _sizes(text: str) -> tuple[Size, ...]:
-    """Parse ``15x15,90x90`` into ``((15, 15), (90, 90))``; each ``LxW`` with L >= W > 0."""
-    try:
-        pairs = (s.lower().split("x") for s in text.split(","))
-        sizes = tuple((float(length), float(width)) for length, width in pairs)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected sizes like 15x15,90x90, got {text!r}") from None
-    if not all(length >= width > 0 for length, width in sizes):
-        raise argparse.ArgumentTypeError(f"each size LxW needs L >= W > 0, got {text!r}")
-    return sizes

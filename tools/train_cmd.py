@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tools.cli import command_line, probability
+from tools.cli import command_line, prior_sizes, probability
 from tools.train.data import MIN_VISIBLE
 
 
@@ -25,6 +25,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--angle-step", type=float, default=20.0, help="prior angle step in degrees")
+    parser.add_argument("--priors", nargs=2, type=prior_sizes, metavar="LxW,...",
+                        help="prior sizes in ROI px on stride 4, then on stride 8, e.g. 76x18,82x9 106x25 "
+                             "(default: the shipped model's, 76x18 106x25)")
     parser.add_argument("--max-minutes", type=float, help="stop after the epoch that exceeds this budget")
     parser.add_argument("--min-visible", type=float, default=MIN_VISIBLE,
                         help=f"train objects at least this visible as positives, ignore the rest ({MIN_VISIBLE})")
@@ -55,8 +58,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: --background-below must lie in 0 .. --min-visible ({args.min_visible}), got "
               f"{args.background_below}", file=sys.stderr)
         return 2
+    priors = (PriorConfig.shipped(args.angle_step) if args.priors is None
+              else PriorConfig(sizes=tuple(args.priors), angle_step_deg=args.angle_step))
     cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
-                      priors=PriorConfig.shipped(args.angle_step), epochs=args.epochs, batch_size=args.batch_size,
+                      priors=priors, epochs=args.epochs, batch_size=args.batch_size,
                       lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tools.cli import command_line, int_at_least, positive_float
+from tools.cli import command_line, int_at_least, positive_float, probability
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +21,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=2e-3, help="peak learning rate (one-cycle)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the drawn boxes and the weights")
     parser.add_argument("--threads", type=int_at_least(1), default=2, help="PyTorch threads")
+    parser.add_argument("--colour-dropout", type=probability, default=0.0, metavar="P",
+                        help="make this share of training crops colour-blind, as binpick train's option (default 0)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -30,7 +32,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: training needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
         return 1
     cfg = ReboxConfig(data=args.data, val=args.val, out=args.out, steps=args.steps, batch_size=args.batch_size,
-                      lr=args.lr, seed=args.seed, threads=args.threads,
+                      lr=args.lr, seed=args.seed, threads=args.threads, colour_dropout=args.colour_dropout,
                       command=command_line("train-rebox"))
     try:
         train_rebox(cfg)

@@ -26,7 +26,7 @@ from daemon.detect.model_card import ReboxCard
 from daemon.detect.rebox import MOVES, box_axes, box_crops, encode
 from daemon.geometry.iou import ariou180_matrix
 from tools.plots import line_plot
-from tools.train.data import RoiSample, height_noise, load_datasets, photometric
+from tools.train.data import RoiSample, colour_blind, height_noise, load_datasets, photometric
 from tools.train.network import HEIGHT_MEAN_MM, HEIGHT_STD_MM, INPUT_MEAN, INPUT_STD, conv_bn
 from tools.train.trainer import save_checkpoint
 
@@ -53,6 +53,8 @@ class ReboxConfig:
     seed: int = 0
     threads: int = 2
     width: int = 32
+    colour_dropout: float = 0.0
+    """Share of training crops made colour-blind (:func:`tools.train.data.colour_blind`), as the detector's."""
     command: str = ""
 
 
@@ -127,8 +129,9 @@ def _flip(x: np.ndarray, t: np.ndarray, half_turn: bool, mirror: bool) -> tuple[
 
 
 def crop_batch(rng: np.random.Generator, samples: list[RoiSample], targets: list[np.ndarray], n: int,
-               card: ReboxCard, augment: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` crops (n, 4, W, L) of boxes drawn around the parts of random images, and their targets (n, 5)."""
+               card: ReboxCard, augment: bool = True, colour_dropout: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` crops (n, 4, W, L) of boxes drawn around the parts of random images, and their targets (n, 5);
+    with ``augment``, a ``colour_dropout`` share of them colour-blind."""
     xs, ts = [], []
     count = 0
     while count < n:
@@ -144,7 +147,10 @@ def crop_batch(rng: np.random.Generator, samples: list[RoiSample], targets: list
         if augment:
             for j in range(len(x)):
                 colour = np.ascontiguousarray(x[j, :3].transpose(1, 2, 0)).astype(np.uint8)
-                x[j, :3] = photometric(rng, colour).transpose(2, 0, 1)
+                colour = photometric(rng, colour)
+                if colour_dropout > 0 and rng.random() < colour_dropout:  # no draw at 0: as without it
+                    colour = colour_blind(rng, colour)
+                x[j, :3] = colour.transpose(2, 0, 1)
                 x[j, 3] = height_noise(rng, x[j, 3])
                 x[j], t[j] = _flip(x[j], t[j], rng.random() < 0.5, rng.random() < 0.5)
         xs.append(x)
@@ -163,7 +169,8 @@ class _Batches(torch.utils.data.IterableDataset):
     def __iter__(self) -> Any:
         rng = np.random.default_rng(self.cfg.seed)
         for _ in range(self.cfg.steps):
-            yield crop_batch(rng, self.samples, self.targets, self.cfg.batch_size, self.card)
+            yield crop_batch(rng, self.samples, self.targets, self.cfg.batch_size, self.card,
+                             colour_dropout=self.cfg.colour_dropout)
 
 
 def _errors(pred: torch.Tensor, truth: torch.Tensor, card: ReboxCard) -> np.ndarray:
