@@ -22,7 +22,7 @@ test: $(STAMP)
 
 # Reproduce the shipped model from scratch: generate the data, train (about 45 + 10 min on 2 cores, the second stage the 10), export, evaluate.
 # A model for cells where colour contrast can vanish (black or grey bins, dim light) adds `--colour-dropout 0.3`
-# to `binpick train` (docs/detector.md, colour dropout); the shipped model is trained without it.
+# to `binpick train` (docs/train-your-own-parts.md); the shipped model is trained without it.
 DATA ?= data
 model: $(STAMP)
 	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 2500 --seed 1000 --preset paper --workers 2

@@ -161,7 +161,7 @@ def test_repeatability_reports_each_objects_spread(cells: Cells, tmp_path: Path)
 
     The static cell's positions are repeatable to well under the 3 mm limit. Its yaw need not be: a pen lying
     on one it crosses at 6° has its box pulled towards the lower pen in one of the four frames (5° with the
-    shipped model, 2.07° RMS against the 2° limit; docs/detector.md, known weaknesses), and the check must say so.
+    shipped model, 2.07° RMS against the 2° limit; docs/design.md, known limitations), and the check must say so.
     """
     cfg = config(tmp_path, cells.paper)
     rc, report = run("repeatability", "--config", cfg, "--yes", "--json", tmp_path / "r.json")

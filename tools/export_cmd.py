@@ -18,7 +18,7 @@ from typing import Any
 from daemon.detect.model_card import ModelError, ReboxCard, card_path, load_card, threshold_problem, write_card
 
 UNSURE_NMS_IOU = 0.4
-"""The NMS IoU below the operating threshold unless told (the shipped model's; docs/detector.md)."""
+"""The NMS IoU below the operating threshold unless told (the shipped model's; docs/design.md)."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

@@ -43,7 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="train each positive's score towards its box's ArIoU with the truth (quality focal loss)")
     parser.add_argument("--bf16", action="store_true",
                         help="run the network's forward pass in bfloat16: faster on CPUs with AVX-512 BF16 or AMX, "
-                             "about 10x slower on others (emulated; see docs/detector.md)")
+                             "about 10x slower on others (emulated; docs/train-your-own-parts.md)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
 
 

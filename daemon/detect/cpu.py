@@ -2,7 +2,7 @@
 
 Without VNNI (AVX2 only, as on many industrial PCs) ONNX Runtime adds pairs of uint8 × int8 products in 16 bits,
 which int8 weights using their full range can overflow: such a model then computes other scores there than on
-the machine it was checked on. Weights quantised to 7 bits cannot overflow (docs/detector.md).
+the machine it was checked on. Weights quantised to 7 bits cannot overflow (docs/design.md).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The second stage: each detection re-boxed from a crop of the ROI aligned with it (colour and height).
 
 The one-stage network places a box from a prior 4 or 8 px away; on a part partly under others it is often
-10–20 px off along the part, whose visible end it did not weigh (docs/detector.md). A small network sees
+10–20 px off along the part, whose visible end it did not weigh (docs/design.md). A small network sees
 each box's own crop — two box lengths along its axis, resampled so the box's axis is the crop's x axis —
 and regresses where the part in it lies relative to the box: along and across the axis (in box lengths) and
 its angle (degrees). It also learns the part's length and width (finding both ends of a part is what places

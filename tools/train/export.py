@@ -4,7 +4,7 @@ int8 follows DESIGN.md: ``quant_pre_process`` then ``quantize_static`` with per-
 **uint8 activations** (U8S8: every convolution fuses into QLinearConv; the S8S8 default runs slower than
 fp32), calibrated on real ROI crops. The weights use 7 of their 8 bits (``reduce_range``): a CPU without VNNI
 (AVX2, many industrial PCs) adds pairs of uint8 × int8 products in 16 bits, which full-range weights overflow, so
-the same model would give other detections on another CPU (ONNX Runtime's quantization guide; docs/detector.md).
+the same model would give other detections on another CPU (ONNX Runtime's quantization guide; docs/design.md).
 Prior decoding and NMS stay out of the graph (NumPy at run time).
 """
 

@@ -3,7 +3,7 @@ one-stage network misplaces them, their crops, and a small CNN that learns to pu
 
 The drawn boxes are mostly close (a few percent of a length off along, 2° turned) and half of them far off
 along the part (up to a quarter of its length) or turned up to 15°: the second kind is the detector's tail
-on parts partly under others (docs/detector.md). A box drawn on a part mostly hidden in a stack under a
+on parts partly under others (docs/design.md). A box drawn on a part mostly hidden in a stack under a
 visible one (ArIoU180 ≥ 0.5) learns to go to the visible one: that is the part to pick, and the one the
 evaluation counts.
 """
