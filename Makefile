@@ -43,6 +43,34 @@ model: $(STAMP)
 families: $(STAMP)
 	$(BIN)/binpick families --data $(DATA)/families --table docs/families.md --frames 500 --seed 50000
 
+# The results table (docs/results.md, and its accuracy table in the README): the shipped model, int8 and fp32, on
+# two fresh generated test sets (seeds never used in training) and, when ../shared/real is beside the clone, on the
+# real frame of the paper's cell; the cycle timed with `binpick bench`. The sets are kept under $(DATA)/results.
+# RESULTS_FRAMES=N makes smaller sets for a quick look (the table's frames column says how many).
+.PHONY: results
+REAL ?= ../shared/real/paper_scene_1
+RESULTS_FRAMES ?= 200
+RESULTS := $(DATA)/results
+FP32 := models/binpick-pens.onnx
+HAVE_REAL = $(wildcard $(REAL)/recording.json)
+results: $(STAMP)
+	$(BIN)/binpick synth --out $(RESULTS)/test_paper --frames $(RESULTS_FRAMES) --seed 7777 --preset paper --workers 2
+	$(BIN)/binpick synth --out $(RESULTS)/test2_paper --frames $(RESULTS_FRAMES) --seed 9999 --preset paper --workers 2
+	$(BIN)/binpick eval --dataset $(RESULTS)/test_paper --json $(RESULTS)/test.int8.json
+	$(BIN)/binpick eval --dataset $(RESULTS)/test_paper --model $(FP32) --json $(RESULTS)/test.fp32.json
+	$(BIN)/binpick eval --dataset $(RESULTS)/test_paper --pose-method paper --json $(RESULTS)/test.paper_pose.json
+	$(BIN)/binpick eval --dataset $(RESULTS)/test2_paper --json $(RESULTS)/test2.int8.json
+	$(if $(HAVE_REAL),$(BIN)/binpick eval --dataset $(REAL) --json $(RESULTS)/real.int8.json)
+	$(BIN)/binpick bench --dataset $(RESULTS)/test_paper --json $(RESULTS)/bench.int8.json
+	$(BIN)/binpick bench --dataset $(RESULTS)/test_paper --model $(FP32) --json $(RESULTS)/bench.fp32.json
+	$(BIN)/binpick report --out docs/results.md --readme README.md \
+	    --eval 'test set seed 7777 (int8)=$(RESULTS)/test.int8.json' \
+	    --eval 'test set seed 7777 (fp32)=$(RESULTS)/test.fp32.json' \
+	    --eval 'test set seed 7777 (int8, paper pose method)=$(RESULTS)/test.paper_pose.json' \
+	    --eval 'second test set seed 9999 (int8)=$(RESULTS)/test2.int8.json' \
+	    $(if $(HAVE_REAL),--eval 'real frame of the paper cell (int8)=$(RESULTS)/real.int8.json') \
+	    --bench 'int8=$(RESULTS)/bench.int8.json' --bench 'fp32=$(RESULTS)/bench.fp32.json'
+
 # Install on the cell PC (docs/deployment.md): the venv under $(PREFIX) (no PyTorch), the systemd units, the udev
 # rules and /etc/binpick/binpick.toml. `sudo make install`; DESTDIR=DIR stages the tree under DIR instead of /;
 # EXTRAS=oak (or oak,realsense) adds the camera SDK.

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("tools.eval_cmd", "evaluate a model on labelled data: AP11 (Table 2), pose errors (Table 3), plots"),
     "bench": ("tools.bench_cmd", "time the perception cycle per stage (FORMATS.md §4)"),
     "families": ("tools.families_cmd", "evaluate a model on one generated set per family of cells, as one table"),
+    "report": ("tools.report_cmd", "render binpick eval / bench reports as the results table (docs/results.md)"),
     "demo": ("tools.demo", "generate a few paper-like scenes and an annotated preview of markers, ROI, ground truth"),
     "record": ("tools.record_cmd", "record the configured camera (OAK-D, RealSense or replay) into a recording"),
     "calibrate": ("tools.calibrate.cli", "commission a cell: markers, table, baseline, robot, verify, repeatability"),

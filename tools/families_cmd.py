@@ -23,6 +23,7 @@ import numpy as np
 from daemon.atomic import write_bytes_atomic
 from tools.cli import command_line, int_at_least
 from tools.cli import main as cli_main
+from tools.report_cmd import cell
 from tools.synth.generate import generate
 from tools.synth.presets import FAMILIES, PRESETS, FamilyError, Preset, draw_families, with_families
 
@@ -75,10 +76,6 @@ def _ready(folder: Path, frames: int, seed: int) -> bool:
     return json.loads(meta.read_text()).get("synthetic", {}).get("seed") == seed
 
 
-def _cell(value: Any, digits: int = 3) -> str:
-    return "–" if value is None else f"{value:.{digits}f}"
-
-
 def table_row(name: str, report: dict[str, Any]) -> str:
     """One Markdown row from a ``binpick eval`` report (FORMATS.md §3, with its optional ``picks`` block)."""
     pose = report["pose"]
@@ -86,10 +83,10 @@ def table_row(name: str, report: dict[str, Any]) -> str:
     picks = report.get("picks") or {}
     first = (picks.get("first") or {}).get("position_error_mm") or {}
     found = report["objects"] - report["difficult"]
-    return (f"| {name} | {report['frames']} | {found} | {_cell(report['ap11']['0.5'])} | "
-            f"{_cell(report['ap11']['0.7'])} | {_cell(pos['mean'], 2)} / {_cell(pos['p95'], 2)} / "
-            f"{_cell(pos['max'], 1)} | {_cell(pose['orientation_error_deg']['mean'], 2)} | "
-            f"{picks.get('frames_with_pick', '–')} | {_cell(first.get('max'), 1)} |")
+    return (f"| {name} | {report['frames']} | {found} | {cell(report['ap11']['0.5'])} | "
+            f"{cell(report['ap11']['0.7'])} | {cell(pos['mean'], 2)} / {cell(pos['p95'], 2)} / "
+            f"{cell(pos['max'], 1)} | {cell(pose['orientation_error_deg']['mean'], 2)} | "
+            f"{picks.get('frames_with_pick', '–')} | {cell(first.get('max'), 1)} |")
 
 
 HEADER = ("| set | frames | pens | AP11 @0.5 | AP11 @0.7 | position mean / p95 / max (mm) | yaw mean (°) | "
