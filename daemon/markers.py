@@ -24,8 +24,8 @@ def detector_parameters() -> cv2.aruco.DetectorParameters:
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     p.cornerRefinementWinSize = 3
     p.perspectiveRemovePixelPerCell = 8
-    # four adaptive-threshold windows, 5 to 29 px: all four markers in 300/301 paper-preset frames (the real
-    # frame's ID1 touches the bin) and 397/400 training frames, as many as six windows from 3 to 33 px found
+    # four adaptive-threshold windows, 5 to 29 px: they find the markers as often as six windows from 3 to 33 px,
+    # in fewer passes
     p.adaptiveThreshWinSizeMin = 5
     p.adaptiveThreshWinSizeMax = 29
     p.adaptiveThreshWinSizeStep = 8

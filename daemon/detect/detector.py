@@ -27,8 +27,8 @@ log = logging.getLogger("binpick.detector")
 
 def session_options(threads: int) -> ort.SessionOptions:
     """ONNX Runtime options for a small CPU model: ``threads`` intra-op threads, sequential execution, and threads
-    that sleep when idle: spinning ones took the cores from the NumPy stages and from the second session's
-    threads, which doubled the cycle (docs/performance.md)."""
+    that sleep when idle: spinning ones take the cores from the NumPy stages and from the second stage's own
+    threads (docs/performance.md)."""
     opts = ort.SessionOptions()
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.intra_op_num_threads = threads

@@ -14,7 +14,8 @@ from daemon.detect.encoding import decode
 from daemon.geometry.nms import nms_with_voting, rotated_nms
 
 VOTE_IOU = 0.6
-"""Box-voting overlap: on the test set it cuts the along-axis centre error of matched pens by a fifth."""
+"""Box-voting overlap: a kept box becomes the score-weighted mean of the duplicates above it, whose regression
+errors are independent (the centre along a part is the box's least certain parameter)."""
 
 
 @dataclass(frozen=True)

@@ -292,8 +292,8 @@ def augment(rng: np.random.Generator, sample: RoiSample, colour_dropout: float =
 
 MIN_VISIBLE = 0.5
 """Objects at least this visible are trained as positives, the rest ignored: the evaluation's difficult
-threshold. Training the 30–50 % visible pens as positives too (``--min-visible 0.3``, same recipe) gave the same
-AP and a worse pose on the test set (mean 4.18 vs 3.75 mm), so the shipped model keeps 0.5."""
+threshold. Training less visible pens as positives too (``--min-visible 0.3``) does not find more of them and
+makes the pose worse."""
 
 
 def targets(priors: np.ndarray, boxes: np.ndarray, classes: np.ndarray, ignore: np.ndarray,
