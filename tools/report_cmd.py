@@ -75,24 +75,26 @@ def accuracy_row(label: str, report: dict[str, Any], source: Path) -> str:
             f"{cell(first.get('max'), 1)} |")
 
 
+def speed_row(label: str, report: dict[str, Any], source: Path) -> str:
+    """One row from a ``binpick bench`` report: the model, where it ran, each stage's median, the whole cycle."""
+    def get(*keys: str) -> Any:
+        return _field(report, keys, source)
+
+    cpu = report.get("cpu") or {}
+    cpu_text = f"{cpu['model']} ({'VNNI' if cpu.get('vnni') else 'no VNNI'})" if "model" in cpu else "–"
+    stages = " | ".join(cell(get("stages_ms", s, "median"), 2) for s in STAGES[:-1])
+    return (f"| {label} | `{Path(get('model')).name}` | {report.get('precision', '–')} | {get('threads')} | "
+            f"{cpu_text} | {stages} | {cell(get('stages_ms', 'total', 'median'), 2)} / "
+            f"{cell(get('stages_ms', 'total', 'p95'), 2)} | {cell(get('fps'), 1)} | "
+            f"{cell(report.get('prior_matching_s_per_1000_images'), 2)} |")
+
+
 def speed_table(benches: list[tuple[str, dict[str, Any], Path]]) -> str:
-    """The per-stage medians (p95 for the whole cycle) of ``binpick bench`` reports, one row each."""
+    """One row per ``binpick bench`` report."""
     columns = ["run", "model", "precision", "threads", "CPU", *STAGES[:-1], "total median / p95", "fps",
                "prior matching (s / 1000 images)"]
     head = "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns) + "\n"
-    rows = []
-    for label, report, source in benches:
-        def get(*keys: str, r: dict[str, Any] = report, s: Path = source) -> Any:
-            return _field(r, keys, s)
-
-        cpu = report.get("cpu") or {}
-        cpu_text = f"{cpu['model']} ({'VNNI' if cpu.get('vnni') else 'no VNNI'})" if "model" in cpu else "–"
-        stages = " | ".join(cell(get("stages_ms", s, "median"), 2) for s in STAGES[:-1])
-        rows.append(f"| {label} | `{Path(get('model')).name}` | {report.get('precision', '–')} | {get('threads')} | "
-                    f"{cpu_text} | {stages} | {cell(get('stages_ms', 'total', 'median'), 2)} / "
-                    f"{cell(get('stages_ms', 'total', 'p95'), 2)} | {cell(get('fps'), 1)} | "
-                    f"{cell(report.get('prior_matching_s_per_1000_images'), 2)} |")
-    return head + "\n".join(rows) + "\n"
+    return head + "\n".join(speed_row(*b) for b in benches) + "\n"
 
 
 def accuracy_table(evals: list[tuple[str, dict[str, Any], Path]]) -> str:
