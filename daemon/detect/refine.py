@@ -5,11 +5,8 @@ Along each long edge of a box, intensity profiles are sampled across the edge (a
 measuring tools); the strongest step in each profile is the edge there, to a sub-pixel. A straight line is fitted
 to each edge's points robustly (Theil–Sen, then the points within a pixel of it), so where a neighbour covers
 part of the edge, or its own edge runs through the profile, those points fall out instead of pulling the line
-along. The box turns onto the slope the inliers of both edges share.
-
-Second validation set, mean angle error of the matched boxes: colour model 1.57° from the network, 1.43° with
-the earlier structure-tensor refinement (the mean gradient direction in the box, which a covering neighbour's
-edges pull over), 0.90° with the calipers; height-channel model 1.20° → 1.29° → 0.71°.
+along, as they would pull a mean gradient direction over the box. The box turns onto the slope the inliers of
+both edges share.
 """
 
 from __future__ import annotations
@@ -26,8 +23,8 @@ REACH = 0.18
 SAMPLES = 11
 """Samples per profile (about every 0.7 px across a pen's edge)."""
 MIN_STEP = 12.0
-"""Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch). The real D455 frame's edges are
-softer than generated ones: at 16 one of its pens found too few edge points to be refined at all."""
+"""Grey levels per pixel: a weaker step is no edge (a blank or blurred stretch). Low enough for the softer edges
+of a real D455 frame, whose pens a higher threshold leaves with too few edge points to be refined at all."""
 INLIER_PX = 1.0
 """Edge points within this of an edge's robust line are its inliers."""
 MIN_INLIERS = 6
@@ -40,12 +37,9 @@ WEAK_SUPPORT = 22
 box more than 6° off about 15) and the calipers also start from ``OTHER_STARTS_DEG`` about it."""
 OTHER_STARTS_DEG = (-16.0, -8.0, 8.0, 16.0)
 SWITCH_RATIO, SWITCH_MARGIN = 2.0, 10
-"""Another start wins if it finds at least this many times, and this many more, edge points. Since the second
-stage turns boxes onto their parts (0.9° off on its validation boxes), one turned 16° takes more to win: at 1.5
-a box on a pen in a pile turned onto its neighbour's edges (test set, frame 51: 20.7 mm off; session 21, int8,
-second / third / fourth validation sets 1.042 / 1.015 / 1.054 → 1.041 / 1.017 / 1.040 mm, yaw 0.501 / 0.523 /
-0.562° → 0.501 / 0.519 / 0.543°; 1.75: 1.041 / 1.016 / 1.048 mm; 2.5: 1.041 / 1.015 / 1.037 mm but yaw 0.525° on
-the third; fp32 1.101 / 1.038 / 1.034 → 1.100 / 1.022 / 1.035 mm)."""
+"""Another start wins if it finds at least this many times, and this many more, edge points. The second stage
+already turns boxes onto their parts, so a start turned far from the network's angle must find clearly more of the
+edges to win: with a smaller ratio, a box on a pen in a pile turns onto its neighbour's edges."""
 
 _PAIRS = np.triu_indices(CALIPERS, 1)
 
