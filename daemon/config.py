@@ -31,7 +31,7 @@ from daemon.constraints import (
     Score,
 )
 from daemon.picking import PickRules
-from daemon.pose import PART_LENGTH_MM, PART_THICKNESS_MM
+from daemon.pose.tuning import PART_LENGTH_MM, PART_THICKNESS_MM, PoseTuning
 from daemon.publish.config import ModbusConfig
 
 T = TypeVar("T")
@@ -146,6 +146,9 @@ class PoseConfig:
     part_length_mm: NonNegative = PART_LENGTH_MM
     """The part's length: where one end of a part lies under another, the middle is this far from the end seen
     in the depth, half of it; 0 takes each detected box's length."""
+    tuning: dict[str, PoseTuning] = field(default_factory=dict)
+    """``[pose.tuning.<class>]``: the metric pose's tuning for the model's class of that name, over the model
+    card's (:class:`~daemon.pose.tuning.PoseTuning`; keys left out take the defaults)."""
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ detection; hidden markers with the visible ones agreeing use the baseline's homo
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -21,27 +22,27 @@ from daemon.board import Board
 from daemon.calibration import MarkerBaseline
 from daemon.config import Config
 from daemon.detect.detector import Detector
-from daemon.detect.model_card import ModelCard, ModelError
+from daemon.detect.model_card import ModelCard, ModelError, card_path
 from daemon.detect.postprocess import Detections
 from daemon.detect.refine import refine_angles
 from daemon.drift import MarkerCheck, MarkerState, check_markers
 from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, roi_homography, warp_roi
-from daemon.pose import (
+from daemon.pose import Pose
+from daemon.pose.metric import boxes_in_roi, metric_poses
+from daemon.pose.paper import paper_pose
+from daemon.pose.tuning import (
+    DEFAULT_TUNING,
     PART_LENGTH_MM,
     PART_THICKNESS_MM,
-    Pose,
-    boxes_in_roi,
-    camera_height_mm,
-    metric_poses,
-    outlines_px,
-    paper_pose,
+    PoseTuning,
+    class_tunings,
+    unknown_classes,
 )
+from daemon.projection import camera_height_mm, outlines_px
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
-FLOOR_SHARE = 0.5
-"""A box whose measured top is lower than this share of the part thickness above the table sees the floor."""
 
 
 @dataclass
@@ -70,7 +71,7 @@ class Perception:
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
                  fallback_height_mm: float = 20.0, part_thickness_mm: float = PART_THICKNESS_MM,
                  part_length_mm: float = PART_LENGTH_MM, baseline: MarkerBaseline | None = None,
-                 drift_px: float = 3.0) -> None:
+                 drift_px: float = 3.0, tuning: Mapping[int, PoseTuning] | None = None) -> None:
         self.board = board
         self.detector = detector
         self.size = detector.size
@@ -81,6 +82,8 @@ class Perception:
         self.part_length_mm = part_length_mm
         self.baseline = baseline
         self.drift_px = drift_px
+        self.tuning = dict(tuning or {})
+        """Class id → the metric pose's tuning for that class (classes not in it: the defaults)."""
         self._last_corners: dict[int, np.ndarray] | None = None
         """All markers of the last frame that had them all: where the next frame looks first."""
         c = board.roi_centres_mm()
@@ -131,12 +134,15 @@ class Perception:
                        decode_nms=(t4 - t3 + t6 - t5) * 1e3, pose=(t7 - t6) * 1e3, total=(t7 - t0) * 1e3)
         return PerceptionResult(view, roi, det, poses, timings, check)
 
+    def _tunings(self, det: Detections) -> list[PoseTuning]:
+        """Each detection's pose tuning, by its class."""
+        return [self.tuning.get(int(c), DEFAULT_TUNING) for c in det.class_ids]
+
     def _off_the_floor(self, det: Detections, poses: list[Pose]) -> tuple[Detections, list[Pose]]:
-        """The detections without those whose depth shows the floor: a box measured lower than half a part
-        thickness above the table holds no part; it lies between parts (third validation set: 3288 such
-        boxes, 10 of them above the operating threshold, one matched to a pen, 47 mm off)."""
-        floor = np.array([not p.low_confidence and p.position_mm[2] < FLOOR_SHARE * self.part_thickness_mm
-                          for p in poses], bool)
+        """The detections without those whose depth shows the floor: a box measured lower than ``floor_share``
+        of a part's thickness above the table holds no part; it lies between parts."""
+        floor = np.array([not p.low_confidence and p.position_mm[2] < t.floor_share * self.part_thickness_mm
+                          for p, t in zip(poses, self._tunings(det), strict=True)], bool)
         if not floor.any():
             return det, poses
         keep = np.flatnonzero(~floor)
@@ -145,12 +151,10 @@ class Perception:
 
     def _centred_on_poses(self, boxes: np.ndarray, poses: list[Pose], view: RoiView, K: np.ndarray) -> np.ndarray:
         """The boxes centred on their poses' middles (those measured in the depth): the ends of a part in the
-        depth place it along its axis to about a millimetre, the network's box to ~1.4 px (2.6 mm). Over a stack
-        the network's box lies between the upper part and the one under it; centred, it is the upper part's,
-        as its pose already was (second validation set: pens never matched at ArIoU 0.5 1 → 0, AP11 at 0.9
-        0.555 → 0.652). Where both ends were seen, the box also takes the part's measured length: the network's
-        length is its box's least accurate side (2.2 px off on the second validation set; AP11 at 0.9 0.675 →
-        0.782 there, third 0.628 → 0.750)."""
+        depth place it along its axis more finely than the network's box does. Over a stack the network's box
+        lies between the upper part and the one under it; centred, it is the upper part's, as its pose already
+        was. Where both ends were seen, the box also takes the part's measured length, the network box's least
+        accurate side."""
         measured = np.flatnonzero([not p.low_confidence for p in poses])
         if not len(measured):
             return boxes
@@ -174,7 +178,8 @@ class Perception:
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
         return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
                             part_thickness_mm=self.part_thickness_mm, part_length_mm=self.part_length_mm,
-                            occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes)
+                            occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes,
+                            tunings=self._tunings(det))
 
 
 def perception_for(config: Config, detector: Detector, *, board: Board | None = None,
@@ -182,12 +187,16 @@ def perception_for(config: Config, detector: Detector, *, board: Board | None = 
     """The perception configuration ``config`` runs (``[pose]``, the drift threshold), for the daemon,
     ``binpick eval``, ``binpick bench`` and the calibration steps alike, so that they cannot differ;
     ``board``: the board as a recording describes it (default ``[board]``), ``baseline``: the commissioning
-    baseline (drift check). Raises :class:`ModelError` when ``[roi] size_px`` is not the model's input size."""
+    baseline (drift check). Each class's pose tuning is ``[pose.tuning.<class>]``, else the model card's
+    ``pose_tuning``, else the defaults. Raises :class:`ModelError` when ``[roi] size_px`` is not the model's input
+    size or ``[pose.tuning]`` names a class the model does not detect."""
     check_roi_size(config.roi.size_px, detector.card, detector.model_path)
     p = config.pose
+    check_tuned_classes(p.tuning, detector.card, detector.model_path)
     return Perception(board or config.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
                       part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
-                      drift_px=config.calibration.drift_px)
+                      drift_px=config.calibration.drift_px,
+                      tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning))
 
 
 def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:
@@ -197,3 +206,11 @@ def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:
         s = card.input_size_px
         raise ModelError(f"roi.size_px = {size_px} in the configuration, but {model} takes {s} x {s} px ROI images "
                          f"(its card's input_size_px): set roi.size_px = {s} or use a model trained at {size_px} px")
+
+
+def check_tuned_classes(tuned: Mapping[str, PoseTuning], card: ModelCard, model: Path) -> None:
+    """Every ``[pose.tuning.<class>]`` table must name one of the model's classes: a misspelt name would leave
+    its class on the defaults without a word."""
+    if unknown := unknown_classes(tuned, card.classes):
+        raise ModelError(f"pose.tuning.{unknown[0]} in the configuration: {model} detects no class {unknown[0]!r} "
+                         f"(the classes in {card_path(model)}: {', '.join(card.classes)})")

@@ -21,18 +21,18 @@ import numpy as np
 
 from daemon.constraints import Between, Count, FieldError, NonNegative, Positive, Score
 from daemon.detect.postprocess import Detections
-from daemon.geometry.raster import fill_quad, mask_pixels, quad_window
+from daemon.geometry.raster import quad_pixels
 from daemon.geometry.rbox import axis_angle_deg
 from daemon.markers import BoardPose
 from daemon.pose import Pose
+from daemon.projection import board_points, board_to_image
 from daemon.reasons import Reason
 
 Order = Literal["highest", "score", "nearest"]
 
 SAME_PART_MM, SAME_PART_DEG = 10.0, 10.0
 """Two pick points this close (3D), with yaws this alike, are one part detected twice: a box over a stack that the
-pose centred on the upper part, as another box already was (such pairs of the shipped model's sure detections lie
-0.2–9.9 mm and 0.1–9.8° apart on generated scenes). Crossing parts differ in yaw, stacked ones in height."""
+pose centred on the upper part, as another box already was. Crossing parts differ in yaw, stacked ones in height."""
 
 
 class Outcome(enum.Enum):
@@ -208,23 +208,13 @@ def finger_footprints_mm(pose: Pose, gripper: Gripper) -> np.ndarray:
 def heights_in_footprint(depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, quad_mm: np.ndarray,
                          at_height_mm: float) -> np.ndarray:
     """Heights above the table (mm) of the valid depth pixels seen inside a board-plane quad at a height."""
-    pts = np.c_[quad_mm, np.full(4, -at_height_mm)]  # board frame, z into the table
-    cam = pts @ board_pose.R.T + board_pose.t
-    px = (cam @ K.T)[:, :2] / cam[:, 2:3]
-    window = quad_window(px, depth_mm.shape)
-    if window is None:
+    px = board_to_image(np.c_[quad_mm, np.full(4, -at_height_mm)], K, board_pose)  # board frame, z into the table
+    xs, ys = quad_pixels(px, depth_mm.shape)
+    z = depth_mm[ys, xs].astype(np.float64)
+    valid = z > 0
+    if not valid.any():
         return np.zeros(0)
-    x0, y0, x1, y1 = window
-    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    fill_quad(mask, px, (x0, y0))
-    z = depth_mm[y0:y1, x0:x1].astype(np.float64)
-    mask[z <= 0] = 0
-    xs, ys = mask_pixels(mask)
-    if not len(xs):
-        return np.zeros(0)
-    rays = np.c_[xs + x0, ys + y0, np.ones(len(xs))] @ np.linalg.inv(K).T
-    board = (rays * z[ys, xs][:, None] - board_pose.t) @ board_pose.R
-    return -board[:, 2]
+    return -board_points(np.column_stack([xs[valid], ys[valid]]), z[valid], np.linalg.inv(K), board_pose)[:, 2]
 
 
 def fingers_clear(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, gripper: Gripper,

@@ -26,6 +26,7 @@ from daemon.config import (
     RoiConfig,
     load_config,
 )
+from daemon.pose.tuning import PoseTuning
 from daemon.publish import registers as reg
 from daemon.publish.config import allows
 from daemon.publish.modbus import ModbusPublisher
@@ -132,7 +133,8 @@ def _keys(cls: type, prefix: str = "") -> set[str]:
     return out
 
 
-def _flatten(data: dict, prefix: str = "", stop: frozenset[str] = frozenset({"board.markers"})) -> set[str]:
+def _flatten(data: dict, prefix: str = "",
+             stop: frozenset[str] = frozenset({"board.markers", "pose.tuning"})) -> set[str]:
     out = set()
     for k, v in data.items():
         key = f"{prefix}{k}"
@@ -249,11 +251,25 @@ def test_missing_marker_ids(tmp_path: Path) -> None:
     ("[detector]\nscore_threshold = 1.0\n", "detector.score_threshold", "number >= 0 and < 1, got 1.0"),
     ("[detector]\nnms_iou_unsure = 1.5\n", "detector.nms_iou_unsure", "number >= 0 and <= 1, got 1.5"),
     ("[detector]\nnms_iou = -0.1\n", "detector.nms_iou", "number >= 0 and <= 1, got -0.1"),
+    ("[pose.tuning.pen]\nend_search_mm = 0\n", "pose.tuning.pen.end_search_mm", "expected a number > 0, got 0.0"),
+    ("[pose.tuning.pen]\nline_bins = 1\n", "pose.tuning.pen.line_bins", "expected an integer >= 2, got 1"),
+    ("[pose.tuning.pen]\nmax_tilt_deg = 90\n", "pose.tuning.pen.max_tilt_deg", "number >= 0 and < 90, got 90.0"),
+    ("[pose.tuning.pen]\ninner_width = 0.6\n", "pose.tuning.pen.inner_width", "at most strip_width (0.5), got 0.6"),
+    ("[pose.tuning.pen]\nstrip_length = 1.6\n", "pose.tuning.pen.far_strip_length",
+     "at least strip_length (1.6), got 1.5"),
 ])
 def test_out_of_range(tmp_path: Path, text: str, key: str, expected: str) -> None:
     path, e = config_error(tmp_path, text)
     assert (e.file, e.key) == (str(path), key)
     assert expected in e.message
+
+
+def test_pose_tuning_is_set_per_class_and_refuses_unknown_keys(tmp_path: Path) -> None:
+    """``[pose.tuning.<class>]``: the keys given, the defaults for the rest; a misspelt key is named with the file."""
+    config = load_config(write(tmp_path, "[pose.tuning.pen]\nend_search_mm = 25\nmin_end_samples = 4\n"))
+    assert config.pose.tuning == {"pen": PoseTuning(end_search_mm=25.0, min_end_samples=4)}
+    path, e = config_error(tmp_path, "[pose.tuning.pen]\nend_search = 25\n")
+    assert (e.file, e.key) == (str(path), "pose.tuning.pen.end_search") and "end_search_mm" in e.message
 
 
 @pytest.mark.parametrize("text", ["[camera\nbackend = 'replay'\n", "roi.size_px = \n", "a = 1\na = 2\n"])

@@ -30,7 +30,7 @@ from daemon.camera.replay import ReplayCamera, ReplayFaults
 from daemon.config import load_config
 from daemon.geometry.rbox import rbox_to_corners
 from daemon.markers import MarkerDetector, marker_centres
-from daemon.pose import roi_to_image
+from daemon.projection import roi_to_image
 from daemon.publish import registers as reg
 from daemon.reasons import Reason
 from daemon.recording import Recording

@@ -376,7 +376,7 @@ def test_postprocess_recovers_boxes_from_ideal_outputs() -> None:
 
 
 def test_runtime_never_imports_torch() -> None:
-    code = ("import sys, daemon.detect.detector, daemon.pose, daemon.markers, daemon.camera.replay; "
+    code = ("import sys, daemon.detect.detector, daemon.pose.metric, daemon.markers, daemon.camera.replay; "
             "sys.exit('torch' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 

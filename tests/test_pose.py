@@ -12,19 +12,11 @@ import pytest
 
 from daemon.board import Board
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
-from daemon.pose import (
-    boxes_in_roi,
-    camera_height_mm,
-    find_end,
-    fit_height_along_axis,
-    metric_pose,
-    metric_poses,
-    middle_offset,
-    outlines_px,
-    paper_pose,
-    pick_point_shift,
-    reach,
-)
+from daemon.pose.ends import find_end, middle_offset, pick_point_shift, reach
+from daemon.pose.metric import boxes_in_roi, metric_poses
+from daemon.pose.paper import paper_pose
+from daemon.pose.top_line import fit_height_along_axis
+from daemon.projection import camera_height_mm, outlines_px
 from daemon.recording import Recording
 from tools.synth.generate import generate
 from tools.synth.groundtruth import ground_truth
@@ -61,7 +53,8 @@ def test_metric_pose_of_a_flat_object_is_exact() -> None:
     pose = _straight_down()
     H = _roi_homography(pose)
     rbox = np.array([150.0, 120.0, 70.0, 18.0, 30.0])  # ROI px: 1.833 mm/px
-    p = metric_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 20.0), K, pose, fallback_height_mm=0.0)
+    p, = metric_poses(rbox[None], np.linalg.inv(H), _flat_depth(pose, 20.0), K, pose, fallback_height_mm=0.0,
+                      part_thickness_mm=0.0)
     assert p.position_mm == pytest.approx((*_seen_at((150 * 550 / 300, 120 * 550 / 300), 20.0), 20.0), abs=0.6)
     assert p.yaw_deg == pytest.approx(150.0, abs=0.2)  # CCW on screen 30° = board yaw −30° (y points down)
     assert p.valid_depth_share == 1.0 and not p.low_confidence
@@ -82,7 +75,8 @@ def test_pen_across_another_keeps_each_its_own_height() -> None:
     assert lower.position_mm[2] == pytest.approx(20.0, abs=0.6)
     assert upper.position_mm[2] == pytest.approx(35.0, abs=0.6)
     # without knowing which one lies on top, the shared pixels would be the upper pen's: its height
-    assert metric_pose(boxes[0], H_inv, depth, K, pose, fallback_height_mm=0.0).position_mm[2] > 25.0
+    alone, = metric_poses(boxes[:1], H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
+    assert alone.position_mm[2] > 25.0
     # an upper box that may not cover others (an unsure detection) leaves the lower pen all its pixels
     lower, upper = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0,
                                 occluders=np.array([True, False]))
@@ -139,7 +133,7 @@ def test_box_centre_is_the_middle_of_a_thick_part_seen_obliquely() -> None:
     H_inv = np.linalg.inv(_roi_homography(pose))
     rbox = np.array([60.0, 60.0, 70.0, 18.0, 0.0])  # far off-centre: an oblique view
     depth = _flat_depth(pose, 30.0)
-    p = metric_pose(rbox, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=20.0)
+    p, = metric_poses(rbox[None], H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=20.0)
     assert p.position_mm == pytest.approx((*_seen_at((60 * 550 / 300, 60 * 550 / 300), 20.0), 30.0), abs=0.6)
 
 
@@ -148,8 +142,8 @@ def test_a_poses_middle_is_seen_at_its_box_centre_in_the_roi() -> None:
     pose = _straight_down()
     H = _roi_homography(pose)
     rbox = np.array([60.0, 70.0, 70.0, 18.0, 20.0])
-    p = metric_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 30.0), K, pose, fallback_height_mm=0.0,
-                    part_thickness_mm=20.0)
+    p, = metric_poses(rbox[None], np.linalg.inv(H), _flat_depth(pose, 30.0), K, pose, fallback_height_mm=0.0,
+                      part_thickness_mm=20.0)
     assert boxes_in_roi([p], H, K, pose, 20.0)[0, :2] == pytest.approx(rbox[:2], abs=1e-6)
     # a middle half a thickness lower would be seen nearer the camera's nadir (ROI centre 150, 150)
     nearer = boxes_in_roi([p], H, K, pose, 0.0)[0, :2]
@@ -198,7 +192,8 @@ def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
     pose = _straight_down()
     H = _roi_homography(pose)
     rbox = np.array([150.0, 120.0, 70.0, 18.0, 0.0])
-    p = metric_pose(rbox, np.linalg.inv(H), np.zeros((480, 640), np.uint16), K, pose, fallback_height_mm=35.0)
+    p, = metric_poses(rbox[None], np.linalg.inv(H), np.zeros((480, 640), np.uint16), K, pose,
+                      fallback_height_mm=35.0, part_thickness_mm=0.0)
     assert p.low_confidence and p.valid_depth_share == 0.0
     assert p.position_mm[2] == 35.0
     assert p.position_mm[:2] == pytest.approx(_seen_at((275.0, 220.0), 35.0), abs=0.1)  # on the ray, at h = 35
@@ -434,14 +429,14 @@ def test_a_box_off_along_the_part_is_moved_to_the_part_ends_seen_in_depth() -> N
                                      ).astype(np.int32), 1, cv2.LINE_8, shift=4)  # its top, seen from 780 mm
     depth[mask > 0] = pose.t[2] - 20.0
     box = pen + np.array([3.0, 0, 0, 0, 0])
-    p = metric_pose(box, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0)
+    p, = metric_poses(box[None], H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0)
     assert p.position_mm == pytest.approx((275.0, 275.0, 20.0), abs=0.6)
     covered = depth.copy()
     cv2.fillConvexPoly(mask, np.rint(outlines_px(H_inv, np.array([[185.0, 150.0, 40.0, 40.0, 0.0]]))[0]
                                      ).astype(np.int32), 2)
     covered[mask == 2] = pose.t[2] - 40.0
-    p = metric_pose(box, H_inv, covered, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0,
-                    part_length_mm=70 * 780 / 800 * 550 / 300)  # its top: 70 px seen from 780 mm
+    p, = metric_poses(box[None], H_inv, covered, K, pose, fallback_height_mm=0.0, part_thickness_mm=15.0,
+                      part_length_mm=70 * 780 / 800 * 550 / 300)  # its top: 70 px seen from 780 mm
     assert p.position_mm == pytest.approx((275.0, 275.0, 20.0), abs=0.6)
 
 

@@ -17,6 +17,7 @@ from daemon.markers import BoardPose
 from daemon.perception import Perception, perception_for
 from daemon.picking import PickRules, candidates, fingers_clear, select_picks
 from daemon.pose import Pose
+from daemon.pose.tuning import DEFAULT_TUNING, PoseTuning
 from daemon.reasons import Reason
 from daemon.recording import Recording
 from tools.synth.generate import generate
@@ -179,22 +180,19 @@ def test_eval_threshold_leaves_the_daemons_detections_and_poses_as_they_are(dete
     assert unsure > 0
 
 
-def test_boxes_whose_depth_shows_the_floor_are_dropped_and_no_pen_with_them(tmp_path: Path,
-                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_boxes_whose_depth_shows_the_floor_are_dropped_and_no_pen_with_them(tmp_path: Path) -> None:
     """Between the pens of a pile the network scores boxes over the bin floor; a part's top lies at least half its
     thickness above the table, so those boxes go, and no pen is lost with them."""
-    import daemon.perception
-
     generate(tmp_path / "rec", 8, seed=9191, preset="paper", progress=False)
     rec = Recording(tmp_path / "rec")
-    perception = Perception(rec.info.board, Detector(SHIPPED, score_threshold=0.05))
-    floor_mm = daemon.perception.FLOOR_SHARE * perception.part_thickness_mm
+    detector = Detector(SHIPPED, score_threshold=0.05)
+    perception = Perception(rec.info.board, detector)
+    keeping_all = Perception(rec.info.board, detector, tuning={1: PoseTuning(floor_share=-np.inf)})
+    floor_mm = DEFAULT_TUNING.floor_share * perception.part_thickness_mm
     dropped = 0
     for f in rec:
-        monkeypatch.setattr(daemon.perception, "FLOOR_SHARE", 0.5)
         kept = perception.process(f.color, f.depth, f.K)
-        monkeypatch.setattr(daemon.perception, "FLOOR_SHARE", -np.inf)
-        every = perception.process(f.color, f.depth, f.K)
+        every = keeping_all.process(f.color, f.depth, f.K)
         on_floor = np.array([not p.low_confidence and p.position_mm[2] < floor_mm for p in every.poses], bool)
         assert not any(not p.low_confidence and p.position_mm[2] < floor_mm for p in kept.poses)
         assert len(kept.detections) == len(every.detections) - int(on_floor.sum())

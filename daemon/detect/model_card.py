@@ -17,6 +17,7 @@ from daemon.atomic import write_json_atomic
 from daemon.config import load_tagged_json
 from daemon.detect.encoding import VARIANCES
 from daemon.detect.priors import PriorConfig
+from daemon.pose.tuning import PoseTuning, unknown_classes
 
 CARD_FORMAT = "binpick-model/1"
 INPUT_LAYOUTS = {3: "NCHW float32 BGR 0..255 (normalised inside the graph)",
@@ -77,10 +78,18 @@ class ModelCard:
     metrics: dict[str, Any] = field(default_factory=dict)
     rebox: ReboxCard | None = None
     """The second stage that re-boxes each detection from its own crop (:mod:`daemon.detect.rebox`), if any."""
+    pose_tuning: dict[str, PoseTuning] = field(default_factory=dict)
+    """Class name → the metric pose's tuning for that class's parts (:class:`~daemon.pose.tuning.PoseTuning`; keys
+    left out take the defaults); the configuration's ``[pose.tuning.<class>]`` replaces it. Optional: written only
+    when there is one."""
     format: str = CARD_FORMAT
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        """The card as JSON data; without ``pose_tuning`` when it is empty, so cards without one stay as they are."""
+        data = asdict(self)
+        if not self.pose_tuning:
+            del data["pose_tuning"]
+        return data
 
 
 def card_path(model_path: str | Path) -> Path:
@@ -121,6 +130,9 @@ def load_card(path: str | Path) -> ModelCard:
         raise ModelError(f"{path}: classes: expected at least one class name")
     if problem := threshold_problem(card.score_threshold, card.nms_iou, card.nms_iou_unsure):
         raise ModelError(f"{path}: {problem[0]}: {problem[1]}")
+    if unknown := unknown_classes(card.pose_tuning, card.classes):
+        raise ModelError(f"{path}: pose_tuning.{unknown[0]}: expected one of the card's classes "
+                         f"({', '.join(card.classes)})")
     if card.input_channels not in INPUT_LAYOUTS:
         raise ModelError(f"{path}: input_channels: expected 3 (BGR) or 4 (BGR + height), got {card.input_channels}")
     return card

@@ -42,3 +42,15 @@ def mask_pixels(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0, np.int32), np.zeros(0, np.int32)
     found = found.reshape(-1, 2)
     return found[:, 0], found[:, 1]
+
+
+def quad_pixels(quad_px: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Columns and rows (image pixels) of the pixels the quad covers in an image of ``shape``, in row order."""
+    window = quad_window(quad_px, shape)
+    if window is None:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    x0, y0, x1, y1 = window
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    fill_quad(mask, quad_px, (x0, y0))
+    xs, ys = mask_pixels(mask)
+    return xs + x0, ys + y0
