@@ -47,3 +47,14 @@ def test_urscript_example_uses_the_registers_the_daemon_writes() -> None:
     for register in (f"input int {rtde.SEQ_REGISTER}", f"input int {rtde.STATE_REGISTER}",
                      f"output int {rtde.ACK_REGISTER}"):
         assert register in doc
+
+
+def test_pose_doc_lists_every_tuning_key_with_its_default() -> None:
+    """docs/pose.md's table is the reference for ``[pose.tuning.<class>]``: one row per key, with the default."""
+    import dataclasses
+
+    from daemon.pose.tuning import PoseTuning
+
+    doc = (PROJECT_ROOT / "docs" / "pose.md").read_text()
+    rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+?) \|", doc, re.M))
+    assert rows == {f.name: f"{f.default:g}" for f in dataclasses.fields(PoseTuning)}
