@@ -24,7 +24,7 @@ def end_covered(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expect
     thickness above its top from ``cover_check_mm`` inside that end on."""
     t = tuning
     over = (dh_mm > thickness_mm / 2) & (s_mm > expected_mm - t.cover_check_mm) & (s_mm < expected_mm + t.end_search_mm)
-    return np.count_nonzero(over) >= t.min_end_samples
+    return bool(np.count_nonzero(over) >= t.min_end_samples)
 
 
 def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float,

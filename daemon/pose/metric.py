@@ -68,14 +68,19 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     rough = rough_heights([highest_first(k, first) for k in range(len(boxes))])
     poses = []
     for k, (p, pts, t) in enumerate(zip(patches, points, tunings, strict=True)):
-        above = [m for m in highest_first(k, rough) if rough[others[k][m]] is not None
-                 and (rough[k] is None or rough[others[k][m]] > rough[k] + part_thickness_mm / 2)]
+        above = [m for m in highest_first(k, rough) if _lies_on(rough[others[k][m]], rough[k], part_thickness_mm / 2)]
         keep, share = p.select(above, t.min_depth_pixels)
         poses.append(_pose_from_depth(origin, rays[k], pts, keep, share, fallback_height_mm=fallback_height_mm,
                                       part_thickness_mm=part_thickness_mm, part_length_mm=part_length_mm,
                                       points_past=partial(_points_past_strip, depth_mm, boxes[k], H_inv, K_inv, pose,
                                                           t), tuning=t))
     return poses
+
+
+def _lies_on(other_mm: float | None, own_mm: float | None, margin_mm: float) -> bool:
+    """Whether a box of rough height ``other_mm`` lies on one of ``own_mm``: more than ``margin_mm`` higher, or
+    measured where this one is not."""
+    return other_mm is not None and (own_mm is None or other_mm > own_mm + margin_mm)
 
 
 def _patches(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, others_px: Sequence[Sequence[np.ndarray]],
@@ -130,7 +135,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     its middle moved along the axis to where the part's ends in the depth put it (:func:`middle_offset`, with the
     depth past the strip from ``points_past`` where it needs it)."""
     centre_dir, end_dirs = rays[:1], rays[1:]
-    low = np.count_nonzero(keep) < tuning.min_depth_pixels or share < tuning.min_valid_share
+    low = bool(np.count_nonzero(keep) < tuning.min_depth_pixels or share < tuning.min_valid_share)
     slope = length = 0.0
     if low:
         h = fallback_height_mm
