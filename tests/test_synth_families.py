@@ -14,7 +14,17 @@ from daemon.board import Board
 from daemon.recording import Recording
 from tools.cli import main as cli
 from tools.synth.generate import SyntheticFrame, generate, generate_frame
-from tools.synth.presets import CAMERAS, FAMILIES, PRESETS, FamilyError, Preset, draw_families, with_families
+from tools.synth.presets import (
+    CAMERAS,
+    FAMILIES,
+    PRESETS,
+    FamilyError,
+    Preset,
+    cell_families,
+    draw_families,
+    frame_families,
+    with_families,
+)
 from tools.synth.raycast import EllipticCylinder, intersect_tube
 from tools.synth.render import BIN, TABLE
 
@@ -90,6 +100,23 @@ def test_synth_cli_selects_and_refuses_families(tmp_path: Path, capsys: pytest.C
                 "lamp=dim"]) == 2
     assert "unknown family axis 'lamp'" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_families_a_training_set_held_are_read_from_its_frames(tmp_path: Path) -> None:
+    from tools.train.data import training_families
+
+    wide, paper = tmp_path / "wide", tmp_path / "paper"
+    generate(wide, 12, seed=9, preset=with_families(PRESETS["wide"], exclude={"bin": ["black_esd"]}),
+             progress=False)
+    generate(paper, 1, seed=9, preset="paper", progress=False)
+    held = training_families([wide])
+    assert "black_esd" not in held["bin"] and len(held["bin"]) >= 2 and held["distractors"] == ["clutter", "none"]
+    assert set(held) == set(FAMILIES) and all(names == sorted(names) for names in held.values())
+    assert cell_families(PRESETS["paper"]) == {"bin": ["glossy_blue"], "light": ["standard"], "distractors": ["none"]}
+    both = training_families([wide, paper])
+    assert "glossy_blue" in both["bin"] and both["pens"] == held["pens"]  # the paper pen is no family's
+    assert frame_families({"preset": "paper", "families": {"bin": "black_esd"}})["bin"] == ["black_esd"]
+    assert training_families([tmp_path / "none"]) == {} and frame_families({"preset": "lab"}) == {}
 
 
 def test_family_frames_are_deterministic_and_worker_independent(tmp_path: Path) -> None:

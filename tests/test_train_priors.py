@@ -1,5 +1,5 @@
 """Prior sizes chosen at training (``binpick train --priors``): they reach the checkpoint, the exported graph and
-its card, and a malformed list is a usage error."""
+its card (with the families its data held), and a malformed list is a usage error."""
 
 from __future__ import annotations
 
@@ -36,6 +36,8 @@ def test_priors_for_narrow_parts_reach_the_exported_model_and_its_card(
     assert outputs["loc"][1] == prior_count(card.priors) == (75 * 75 * 2 + 38 * 38) * 9
     assert len(Detector(tmp_path / "m.onnx").priors) == prior_count(card.priors)
     assert "--priors 76x18,82x9 106x25" in card.training["command"]
+    # the paper cell's own families: the families table marks every other one as never trained on
+    assert card.training["families"] == {"bin": ["glossy_blue"], "distractors": ["none"], "light": ["standard"]}
 
 
 @pytest.mark.parametrize("priors, message", [

@@ -386,3 +386,24 @@ def _check_families() -> None:
 
 
 _check_families()
+
+
+def cell_families(preset: Preset) -> dict[str, list[str]]:
+    """Per axis, the families whose fields equal the preset's own (``paper``: its glossy blue bin, standard light,
+    D455, no distractors); an axis none of them matches is left out."""
+    out: dict[str, list[str]] = {}
+    for axis, families in FAMILIES.items():
+        names = [n for n, fam in families.items() if all(getattr(preset, k) == v for k, v in fam.values.items())]
+        if names:
+            out[axis] = names
+    return out
+
+
+def frame_families(synthetic: dict[str, Any]) -> dict[str, list[str]]:
+    """Per axis, the families one generated frame shows: those its ``synthetic.families`` records, and on the other
+    axes its preset's own (:func:`cell_families`); empty for a frame of an unknown preset."""
+    preset = PRESETS.get(synthetic.get("preset", ""))
+    out = {} if preset is None else cell_families(replace(preset, families=()))
+    for axis, names in (synthetic.get("families") or {}).items():
+        out[axis] = [names] if isinstance(names, str) else list(names)
+    return out

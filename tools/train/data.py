@@ -9,6 +9,7 @@ channel, colour-blind variants that leave the height map alone too.
 from __future__ import annotations
 
 import functools
+import json
 import queue
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -27,6 +28,7 @@ from daemon.height_map import roi_height_map
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
 from daemon.recording import Recording
 from tools.labels.rbox_set import read_rbox_set
+from tools.synth.presets import frame_families
 
 
 @dataclass
@@ -93,6 +95,18 @@ def load_rbox_images(path: Path, size: int, class_names: list[str]) -> list[RoiS
         out.append(RoiSample(img, boxes, np.array(ids, np.int64), np.zeros(len(boxes), bool), str(item.image),
                              np.ones(len(boxes))))
     return out
+
+
+def training_families(paths: Sequence[Path | str]) -> dict[str, list[str]]:
+    """Per axis, every generator family the frames of these recordings show (:func:`frame_families`), sorted;
+    real recordings and ``.rbox`` sets add none. What a model never saw here is held out for it."""
+    seen: dict[str, set[str]] = {}
+    for p in paths:
+        for meta in sorted(Path(p).glob("frames/*.json")):
+            synthetic = json.loads(meta.read_text()).get("synthetic")
+            for axis, names in frame_families(synthetic or {}).items():
+                seen.setdefault(axis, set()).update(names)
+    return {axis: sorted(names) for axis, names in seen.items()}
 
 
 def _scale_boxes(boxes: np.ndarray, sx: float, sy: float) -> np.ndarray:

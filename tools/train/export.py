@@ -24,7 +24,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, ReboxCard, card_path, sha256_file, write_card
 from daemon.detect.priors import PriorConfig
-from tools.train.data import RoiSample, to_tensor_layout
+from tools.train.data import RoiSample, to_tensor_layout, training_families
 from tools.train.network import DRBoxNet
 from tools.train.rebox import ReboxNet, checkpoint_card
 
@@ -119,6 +119,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
         training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
                   "lr": cfg["lr"], "colour_dropout": cfg.get("colour_dropout", 0.0),
+                  "families": training_families(cfg["data"]),
                   "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
                   "history_last": meta["history"][-1] if meta["history"] else {}},
         rebox=rebox,
