@@ -70,7 +70,7 @@ class PickRules:
     min_score: Score = 0.6
     """Detections below this confidence are never picked. Above the shipped model's operating threshold (0.5):
     its scores are its expected overlap with the part, and the few picks scoring 0.5–0.6 are the far-off ones on
-    generated validation scenes (docs/detector.md), while every frame keeps a pick."""
+    generated validation scenes (docs/design.md, Picks), while every frame keeps a pick."""
     allow_low_confidence: bool = True
     """Publish poses whose height came from the floor plane (depth missing), flagged; False drops them."""
     bin_polygon_mm: tuple[tuple[float, float], ...] = ()
