@@ -31,8 +31,11 @@ def test_the_table_is_written_for_the_sets_asked_and_the_sets_are_reused(tmp_pat
                                                    "distractors": ["none"]})
     table = tmp_path / "families.md"
     argv = ["families", "--data", str(tmp_path / "sets"), "--table", str(table), "--frames", "2", "--seed", "5",
-            "--only", "paper", "--only", "bin=black_esd", "--workers", "1", "--model", str(model)]
+            "--only", "paper", "--only", "bin=black_esd", "--workers", "1", "--model", str(model), "--update-card"]
     assert cli_main(argv) == 0
+    metrics = load_card(card_path(model)).metrics
+    assert {"paper/metric", "bin-black_esd/metric"} <= set(metrics)  # the model's card carries every set's figures
+    assert metrics["bin-black_esd/metric"]["frames"] == 2
     rows = [ln for ln in table.read_text().splitlines() if ln.startswith("| ") and not ln.startswith("| set")]
     assert [r.split("|")[1].strip() for r in rows] == ["paper", "bin=black_esd"]
     assert [r.split("|")[2].strip() for r in rows] == ["none", "bin=black_esd"]  # what the model never saw

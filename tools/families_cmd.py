@@ -115,6 +115,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="the daemon configuration whose pipeline is evaluated (binpick eval's)")
     parser.add_argument("--only", action="append", metavar="SET", help="only this set (paper, AXIS=NAME); repeatable")
     parser.add_argument("--workers", type=int_at_least(1), default=2, help="generator worker processes")
+    parser.add_argument("--update-card", action="store_true",
+                        help="record each set's figures in the model card (binpick eval --update-card)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -123,7 +125,8 @@ def main(args: argparse.Namespace) -> int:
     except FamilyError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    extra = [*(["--model", args.model] if args.model else []), *(["--config", args.config] if args.config else [])]
+    extra = [*(["--model", args.model] if args.model else []), *(["--config", args.config] if args.config else []),
+             *(["--update-card"] if args.update_card else [])]
     rows, model = [], ""
     for fs in sets:
         folder = _folder(args.data, fs)
