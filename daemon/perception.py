@@ -10,7 +10,6 @@ detection; hidden markers with the visible ones agreeing use the baseline's homo
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -20,7 +19,7 @@ import numpy as np
 from daemon.board import Board
 from daemon.calibration import MarkerBaseline
 from daemon.config import Config
-from daemon.detect.detector import Detector
+from daemon.detect.detector import Detector, detector_for
 from daemon.detect.model_card import ModelCard, ModelError
 from daemon.detect.postprocess import Detections
 from daemon.detect.refine import refine_angles
@@ -37,6 +36,7 @@ from daemon.pose import (
     outlines_px,
     paper_pose,
 )
+from daemon.stage_timer import StageTimer
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
@@ -64,7 +64,7 @@ class PerceptionResult:
 
 
 class Perception:
-    """Turns an RGB-D frame into detections with poses; :func:`perception_for` builds the one a configuration
+    """Turns an RGB-D frame into detections with poses; :meth:`from_config` builds the one a configuration
     asks for."""
 
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
@@ -86,11 +86,28 @@ class Perception:
         c = board.roi_centres_mm()
         self.mm_per_px = float(np.linalg.norm(c[1] - c[0])) / self.size
 
+    @classmethod
+    def from_config(cls, config: Config, *, detector: Detector | None = None, board: Board | None = None,
+                    baseline: MarkerBaseline | None = None) -> Perception:
+        """The perception ``config`` runs (``[detector]``, ``[pose]``, the drift threshold), for the daemon,
+        ``binpick eval``, ``binpick bench`` and the calibration steps alike, so that they cannot differ.
+
+        ``detector``: the one ``[detector]`` asks for, already loaded (the daemon keeps its own across
+        calibration reloads; default: load it); ``board``: the board as a recording describes it (default
+        ``[board]``); ``baseline``: the commissioning baseline (drift check). Raises :class:`ModelError` for a
+        model that cannot be loaded or whose input size is not ``[roi] size_px``."""
+        detector = detector or detector_for(config.detector)
+        check_roi_size(config.roi.size_px, detector.card, detector.model_path)
+        p = config.pose
+        return cls(board or config.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
+                   part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
+                   drift_px=config.calibration.drift_px)
+
     def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None
                 ) -> PerceptionResult:
         """Run the whole pipeline on one frame (``dist``: the colour lens's OpenCV distortion coefficients, as
         the camera delivers them); an unresolved ROI gives no detections."""
-        t0 = time.perf_counter()
+        timer = StageTimer()
         view = locate_roi(self.markers, color, K, dist, self.size, self._last_corners)
         self._last_corners = dict(view.corners) if view is not None and len(view.corners) >= 4 else None
         check = None
@@ -98,22 +115,21 @@ class Perception:
             check = check_markers(marker_centres(view.corners), self.baseline, self.drift_px)
             if check.state is MarkerState.OK and view.predicted:
                 view = replace(view, H=roi_homography(self.baseline.roi_centres(), self.size))
-        t1 = time.perf_counter()
-        timings = {"markers": (t1 - t0) * 1e3}
+        timer.lap("markers")
         if view is None or view.pose is None or (check is not None and check.state is not MarkerState.OK):
-            timings.update(warp=0.0, infer=0.0, decode_nms=0.0, pose=0.0, total=timings["markers"])
-            return PerceptionResult(view, None, Detections.empty(), [], timings, check)
+            return PerceptionResult(view, None, Detections.empty(), [], timer.timings_ms(STAGES), check)
         roi = warp_roi(color, view.H, self.size)
         height = roi_height_map(depth, view.H, K, view.pose, self.size) if self.detector.needs_height else None
-        t2 = time.perf_counter()
+        timer.lap("warp")
+        # the second stage is network inference: it counts in "infer" (FORMATS.md §4 names the stages)
         loc, conf = self.detector.infer(roi, height if self.detector.takes_height else None)
-        t3 = time.perf_counter()
+        timer.lap("infer")
         det = self.detector.decode(loc, conf)
-        t4 = time.perf_counter()
+        timer.lap("decode_nms")
         det = self.detector.rebox(roi, height, det)
-        t5 = time.perf_counter()
+        timer.lap("infer")
         det = replace(det, boxes=refine_angles(roi, det.boxes))
-        t6 = time.perf_counter()
+        timer.lap("decode_nms")
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
             det, poses = self._off_the_floor(det, poses)
@@ -125,11 +141,8 @@ class Perception:
                 det, poses = self._off_the_floor(det, poses)
                 centred = self._centred_on_poses(det.boxes, poses, view, K)
             det = replace(det, boxes=centred)
-        t7 = time.perf_counter()
-        # the second stage is network inference: it counts in "infer" (FORMATS.md §4 names the stages)
-        timings.update(warp=(t2 - t1) * 1e3, infer=(t3 - t2 + t5 - t4) * 1e3,
-                       decode_nms=(t4 - t3 + t6 - t5) * 1e3, pose=(t7 - t6) * 1e3, total=(t7 - t0) * 1e3)
-        return PerceptionResult(view, roi, det, poses, timings, check)
+        timer.lap("pose")
+        return PerceptionResult(view, roi, det, poses, timer.timings_ms(STAGES), check)
 
     def _off_the_floor(self, det: Detections, poses: list[Pose]) -> tuple[Detections, list[Pose]]:
         """The detections without those whose depth shows the floor: a box measured lower than half a part
@@ -175,19 +188,6 @@ class Perception:
         return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
                             part_thickness_mm=self.part_thickness_mm, part_length_mm=self.part_length_mm,
                             occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes)
-
-
-def perception_for(config: Config, detector: Detector, *, board: Board | None = None,
-                   baseline: MarkerBaseline | None = None) -> Perception:
-    """The perception configuration ``config`` runs (``[pose]``, the drift threshold), for the daemon,
-    ``binpick eval``, ``binpick bench`` and the calibration steps alike, so that they cannot differ;
-    ``board``: the board as a recording describes it (default ``[board]``), ``baseline``: the commissioning
-    baseline (drift check). Raises :class:`ModelError` when ``[roi] size_px`` is not the model's input size."""
-    check_roi_size(config.roi.size_px, detector.card, detector.model_path)
-    p = config.pose
-    return Perception(board or config.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
-                      part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
-                      drift_px=config.calibration.drift_px)
 
 
 def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:

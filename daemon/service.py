@@ -27,10 +27,10 @@ from daemon.annotate import GREEN, RED, YELLOW, draw_rboxes, put_label, scale_rb
 from daemon.calibration import Calibration, CalibrationError, RobotTransform, load_calibration
 from daemon.camera import make_camera
 from daemon.config import Config
-from daemon.detect.detector import detector_for
+from daemon.detect.detector import Detector
 from daemon.drift import MarkerCheck, MarkerState
 from daemon.grabber import FrameGrabber
-from daemon.perception import STAGES, Perception, PerceptionResult, perception_for
+from daemon.perception import STAGES, Perception, PerceptionResult
 from daemon.picking import AvoidList, Outcome, candidates, select_picks
 from daemon.publish.arbiter import Arbiter
 from daemon.publish.handshake import Action
@@ -120,9 +120,9 @@ class Service:
     def __init__(self, config: Config, *, camera_factory: Callable[[], Any] | None = None,
                  stop: threading.Event | None = None) -> None:
         self.config = config
-        self.detector = detector_for(config.detector)
         self.calibration: Calibration | None = self._load_calibration()
         self.perception = self._perception(self.calibration)
+        self.detector = self.perception.detector
         self.grabber = FrameGrabber(camera_factory or (lambda: make_camera(config.camera)),
                                     backoff_s=config.camera.reconnect_s)
         self.avoid = AvoidList(cycles=config.picking.avoid_cycles)
@@ -167,9 +167,11 @@ class Service:
                                    "board → robot transform (binpick calibrate robot)")
         return calibration.robot
 
-    def _perception(self, calibration: Calibration | None) -> Perception:
-        """The pipeline for ``calibration`` (its drift baseline; None: uncommissioned, no drift check)."""
-        return perception_for(self.config, self.detector, baseline=calibration.baseline if calibration else None)
+    def _perception(self, calibration: Calibration | None, detector: Detector | None = None) -> Perception:
+        """The pipeline for ``calibration`` (its drift baseline; None: uncommissioned, no drift check), on
+        ``detector`` (default: load the configured one)."""
+        return Perception.from_config(self.config, detector=detector,
+                                      baseline=calibration.baseline if calibration else None)
 
     def _robot_transform(self) -> RobotTransform | None:
         return self.calibration.robot if self.calibration is not None else None
@@ -183,7 +185,7 @@ class Service:
         self.notifier.reloading()
         try:
             calibration = self._load_calibration()
-            perception = self._perception(calibration)
+            perception = self._perception(calibration, self.detector)
             if self.config.rtde.enabled:
                 self._required_robot(calibration)
         except ValueError as e:

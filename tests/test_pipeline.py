@@ -15,7 +15,7 @@ from conftest import PROJECT_ROOT
 
 from daemon.config import load_config
 from daemon.detect.model_card import ModelError
-from daemon.perception import perception_for
+from daemon.perception import Perception
 from daemon.recording import Recording, RecordingWriter
 from daemon.service import Service
 from tools import eval_cmd, pipeline_args
@@ -63,8 +63,11 @@ def _eval_frame(cfg: Path, recording: Path, *flags: str) -> tuple[np.ndarray, np
     """``binpick eval``'s boxes and pick points on the recording's one frame, at the daemon's threshold."""
     args = build_parser(["eval"]).parse_args(["eval", "--dataset", str(recording), "--json", "unused.json",
                                                "--config", str(cfg), "--score-threshold", "0.5", *flags])
-    config, detector = pipeline_args.pipeline(args, score_threshold=args.score_threshold)
-    frames, *_ = eval_cmd._recording_frames(args, config, detector, None, detector.sure_score)
+    config = pipeline_args.with_options(pipeline_args.configured(args), args)
+    rec = Recording(recording)
+    perception = Perception.from_config(config, board=rec.info.board)
+    frames, *_ = eval_cmd._recording_frames(args, rec, perception, config.picking, None,
+                                            perception.detector.sure_score)
     return frames[0].det_boxes, frames[0].det_position_mm
 
 
@@ -83,7 +86,7 @@ def test_a_daemon_cycle_and_eval_see_a_distorted_frame_alike(distorted: Path, tm
         np.testing.assert_allclose(boxes[k], t.rbox_roi, atol=1e-9)
         np.testing.assert_allclose(positions[k], t.position_mm, atol=1e-9)
     f = Recording(distorted).read(0)
-    pinhole = perception_for(load_config(cfg), service.detector).process(f.color, f.depth, f.K)
+    pinhole = Perception.from_config(load_config(cfg), detector=service.detector).process(f.color, f.depth, f.K)
     off = min(np.linalg.norm(np.subtract(p.position_mm, cycle.targets[0].position_mm)) for p in pinhole.poses)
     assert off > 1.0, "the lens makes no difference: the test would not see it ignored"
 

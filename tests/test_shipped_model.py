@@ -14,7 +14,7 @@ from daemon.config import Config
 from daemon.detect.detector import Detector
 from daemon.geometry.iou import ariou180_matrix
 from daemon.markers import BoardPose
-from daemon.perception import Perception, perception_for
+from daemon.perception import Perception
 from daemon.picking import PickRules, candidates, fingers_clear, select_picks
 from daemon.pose import Pose
 from daemon.reasons import Reason
@@ -70,8 +70,8 @@ def test_real_frame_pens_are_refused_where_a_bin_wall_stands_beside_them(detecto
     offered, for clearance."""
     rec = Recording(real_scene)
     frame = rec.read(0)
-    result = perception_for(Config(), detector, board=rec.info.board).process(frame.color, frame.depth, frame.K,
-                                                                             rec.info.camera.dist)
+    result = Perception.from_config(Config(), detector=detector, board=rec.info.board).process(
+        frame.color, frame.depth, frame.K, rec.info.camera.dist)
     assert result.view is not None and result.view.pose is not None and len(result.poses) == 3
     rules = PickRules()
     sel = select_picks(candidates(result.detections, result.poses), rules, depth_mm=frame.depth, K=frame.K,

@@ -10,18 +10,17 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from daemon.atomic import write_json_atomic
 from daemon.config import ConfigError
 from daemon.detect.cpu import this_cpu
 from daemon.detect.model_card import ModelError
-from daemon.perception import STAGES, perception_for
+from daemon.perception import STAGES, Perception
 from daemon.recording import Recording, RecordingError
+from daemon.stage_timer import StageTimer, StageTimes
 from tools import pipeline_args
 from tools.cli import int_at_least
 from tools.priors_cmd import load_ground_truth, matching_row
@@ -39,34 +38,34 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        config, detector = pipeline_args.pipeline(args)
+        config = pipeline_args.with_options(pipeline_args.configured(args), args)
         rec = Recording(args.dataset)
-        perception = perception_for(config, detector, board=rec.info.board)
+        perception = Perception.from_config(config, board=rec.info.board)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (RecordingError, ModelError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    detector = perception.detector
     frames = [rec.read(i) for i in tqdm(rec.indices[: args.frames], desc="load", unit="frame", disable=None)]
     dist = rec.info.camera.dist
     for f in frames[:WARMUP]:
         perception.process(f.color, f.depth, f.K, dist)
-    times: dict[str, list[float]] = {s: [] for s in STAGES}
-    start = time.perf_counter()
+    times = StageTimes(STAGES)
+    cycles = StageTimer()
     for n in tqdm(range(args.frames), desc="bench", unit="cycle", disable=None):
         f = frames[n % len(frames)]
-        for stage, ms in perception.process(f.color, f.depth, f.K, dist).timings_ms.items():
-            times[stage].append(ms)
-    wall = time.perf_counter() - start
+        times.add(perception.process(f.color, f.depth, f.K, dist).timings_ms)
+    wall_s = cycles.lap("cycles") / 1e3
     _, labels = load_ground_truth(Path(args.dataset), detector.size)
     matching = matching_row(detector.card.priors, labels)["s_per_1000_images"] if labels else None
+    median, p95 = times.median(), times.percentile(95)
     report = {
         "frames": args.frames,
         "threads": args.threads,
-        "stages_ms": {s: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3)}
-                      for s, v in times.items()},
-        "fps": round(args.frames / wall, 2),
+        "stages_ms": {s: {"median": median[s], "p95": p95[s]} for s in STAGES},
+        "fps": round(args.frames / wall_s, 2),
         "model": str(detector.model_path),
         "prior_matching_s_per_1000_images": None if matching is None else round(float(matching), 3),
         "precision": detector.card.precision,

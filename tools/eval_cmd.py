@@ -20,13 +20,14 @@ import numpy as np
 from tqdm import tqdm
 
 from daemon.annotate import GREEN, RED, WHITE, YELLOW, draw_rboxes, put_label, scale_rboxes
-from daemon.config import Config, ConfigError
+from daemon.config import ConfigError
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
-from daemon.perception import PerceptionResult, perception_for
+from daemon.perception import Perception, PerceptionResult
 from daemon.picking import PickRules, candidates, select_picks
 from daemon.recording import Recording, RecordingError
+from daemon.stage_timer import StageTimes
 from tools import pipeline_args
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
 from tools.evaluation.picks import FramePicks, frame_picks, picks_block
@@ -52,18 +53,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worst", type=int, default=10,
                         help="matched objects with the largest position errors listed in the report (with --plots, "
                              "their frames are drawn, as are the frames of every object never found)")
-    parser.add_argument("--score-threshold", type=float, default=0.05,
-                        help="keep detections above this score (default 0.05: AP needs the whole PR curve; the "
-                             "daemon uses the card's operating threshold)")
-    parser.add_argument("--nms-iou", type=float,
-                        help="rotated-NMS IoU threshold (default: the configuration's, else the model card's)")
-    parser.add_argument("--nms-iou-unsure", type=float,
-                        help="rotated-NMS IoU threshold at or below the card's operating threshold (default: "
-                             "the configuration's, else the card's)")
     parser.add_argument("--update-card", action="store_true", help="record the figures in the model card")
     pipeline_args.add_arguments(parser, "the daemon configuration whose pipeline is evaluated: [detector] (model, "
                                         "NMS, second stage; its score_threshold is the picks'), [pose], [roi] and "
-                                        "[picking] (default: the built-in defaults)")
+                                        "[picking] (default: the built-in defaults)", score_threshold=0.05,
+                                score_help="default 0.05: AP needs the whole PR curve; the daemon uses the "
+                                           "configuration's or the card's operating threshold")
 
 
 def _figure(roi: np.ndarray, frame: EvalFrame, label: str, focus: Sequence[int] = (),
@@ -100,21 +95,19 @@ def _picks(result: PerceptionResult, rules: PickRules, operating: float, depth: 
     return select_picks(above, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
 
 
-def _recording_frames(args: argparse.Namespace, config: Config, detector: Detector, plots: Path | None,
-                      operating: float) -> tuple[list[EvalFrame], list[str], dict[str, list[float]], list[FramePicks]]:
+def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perception, rules: PickRules,
+                      plots: Path | None, operating: float
+                      ) -> tuple[list[EvalFrame], list[str], StageTimes, list[FramePicks]]:
     """Each labelled frame's evaluation input, its name (frame number), the stage timings and the errors of the
     picks the daemon would offer."""
-    rec = Recording(args.dataset)
-    perception = perception_for(config, detector, board=rec.info.board)
     dist = rec.info.camera.dist
-    frames, timings, picks = [], {}, []
+    frames, timings, picks = [], StageTimes(), []
     labelled = [i for i in rec.indices if "objects" in rec.read_meta(i)]
     for n, i in enumerate(tqdm(labelled, desc="eval", unit="frame", disable=None)):
         f = rec.read(i)
         objs = f.objects or []
         result = perception.process(f.color, f.depth, f.K, dist)
-        for k, v in result.timings_ms.items():
-            timings.setdefault(k, []).append(v)
+        timings.add(result.timings_ms)
         gt_pos = np.array([o.position_mm for o in objs], float).reshape(-1, 3) if objs else np.zeros((0, 3))
         ef = EvalFrame(result.detections.boxes, result.detections.scores,
                        np.array([o.rbox for o in objs], float).reshape(-1, 5),
@@ -124,7 +117,7 @@ def _recording_frames(args: argparse.Namespace, config: Config, detector: Detect
                        det_yaw_deg=np.array([p.yaw_deg for p in result.poses], float),
                        gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float))
         frames.append(ef)
-        order = _picks(result, config.picking, operating, f.depth, f.K)
+        order = _picks(result, rules, operating, f.depth, f.K)
         picks.append(frame_picks(ef.det_position_mm[order], ef.det_yaw_deg[order], gt_pos, ef.gt_yaw_deg))
         if plots is not None and n < args.annotate and result.roi is not None:
             cv2.imwrite(str(plots / f"detections_{i:06d}.png"), _figure(result.roi, ef, f"frame {i}"))
@@ -198,31 +191,34 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: --worst {args.worst}: the number of worst matches to list must be 0 or more", file=sys.stderr)
         return 2
     try:
-        config, detector = pipeline_args.pipeline(args, score_threshold=args.score_threshold, nms_iou=args.nms_iou,
-                                                  nms_iou_unsure=args.nms_iou_unsure)
+        configured = pipeline_args.configured(args)
+        config = pipeline_args.with_options(configured, args)
+        if args.pose_method:
+            config = dataclasses.replace(config, pose=dataclasses.replace(config.pose, method=args.pose_method))
+        is_recording = (Path(args.dataset) / "recording.json").is_file()
+        rec = Recording(args.dataset) if is_recording else None
+        perception = Perception.from_config(config, board=rec.info.board if rec else None)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except ModelError as e:
+    except (ModelError, RecordingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    detector = perception.detector
     if Path(args.json).resolve() == card_path(detector.model_path).resolve():
         print(f"error: --json {args.json} would overwrite the model's card; choose another file", file=sys.stderr)
         return 2
-    if args.pose_method:
-        config = dataclasses.replace(config, pose=dataclasses.replace(config.pose, method=args.pose_method))
     rules = config.picking
     plots = Path(args.plots) if args.plots else None
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
     picks: list[FramePicks] = []
     try:
-        is_recording = (Path(args.dataset) / "recording.json").is_file()
-        if is_recording:
-            operating = (config.detector.score_threshold if args.config else 0.0) or detector.sure_score
-            frames, names, timings, picks = _recording_frames(args, config, detector, plots, operating)
+        if rec is not None:
+            operating = configured.detector.score_threshold or detector.sure_score
+            frames, names, timings, picks = _recording_frames(args, rec, perception, rules, plots, operating)
         else:
-            (frames, names), timings = _rbox_frames(args, detector, plots), {}
+            (frames, names), timings = _rbox_frames(args, detector, plots), StageTimes()
     except (ModelError, RecordingError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -241,7 +237,7 @@ def main(args: argparse.Namespace) -> int:
                                             "position_error_mm": round(c.position_error_mm, 2)} for c in worst]
         report["picks"] = picks_block(picks, rules)
     if timings:
-        report["stages_ms_median"] = {k: round(float(np.median(v)), 3) for k, v in timings.items()}
+        report["stages_ms_median"] = timings.median()
     write_report(args.json, report)
     if plots is not None:
         plot_pr_curves(pr_curves(evaluation), plots / "pr_curves.png")

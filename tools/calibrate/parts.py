@@ -8,9 +8,8 @@ import numpy as np
 
 from daemon.calibration import Calibration
 from daemon.camera import Frame
-from daemon.detect.detector import detector_for
 from daemon.drift import MarkerCheck
-from daemon.perception import Perception, perception_for
+from daemon.perception import Perception
 from tools.calibrate.source import Cell
 
 
@@ -27,8 +26,7 @@ class Part:
 
 def perception(cell: Cell, calibration: Calibration | None) -> Perception:
     """The perception the daemon would run with this configuration and calibration."""
-    return perception_for(cell.config, detector_for(cell.config.detector), board=cell.board,
-                          baseline=calibration.baseline if calibration else None)
+    return Perception.from_config(cell.config, board=cell.board, baseline=calibration.baseline if calibration else None)
 
 
 def find_parts(per: Perception, frame: Frame) -> tuple[list[Part], bool, MarkerCheck | None]:
