@@ -18,6 +18,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 # Reproduce the shipped model from scratch: generate the data, train (about 45 + 10 min on 2 cores, the second stage the 10), export, evaluate.

@@ -1,7 +1,10 @@
-"""``python -m daemon --config FILE``: the same as ``binpick run``."""
+"""``python -m daemon --config FILE``: the daemon, as ``binpick run`` runs it, without the CLI package."""
 
+import argparse
 import sys
 
-from tools.cli import main
+from daemon.run import configure, main
 
-sys.exit(main(["run", *sys.argv[1:]]))
+parser = argparse.ArgumentParser(prog="python -m daemon", description="Run the binpick daemon.")
+configure(parser)
+sys.exit(main(parser.parse_args()))

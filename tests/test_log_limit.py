@@ -10,7 +10,7 @@ import pytest
 
 from daemon import log_limit
 from daemon.log_limit import RepeatFilter, Throttle
-from tools.run_cmd import setup_logging
+from daemon.log_setup import setup_logging
 
 
 class Clock:

@@ -1,7 +1,8 @@
 """The ``binpick`` console script: one entry point, one subcommand per tool.
 
 Each subcommand lives in its own module exposing ``configure(parser)`` and ``main(args) -> int``; heavy
-imports (PyTorch for training) stay inside those modules' functions so the runtime never loads them.
+imports (PyTorch for training) stay inside those modules' functions so the runtime never loads them. ``run`` is
+the daemon's own entry point (:mod:`daemon.run`, also ``python -m daemon``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 from collections.abc import Callable, Collection
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("tools.run_cmd", "run the daemon: camera → detector → pose → picks → publishers"),
+    "run": ("daemon.run", "run the daemon: camera → detector → pose → picks → publishers"),
     "config": ("tools.config_cmd", "check a configuration file"),
     "dataset": ("tools.dataset_cmd", "validate and summarise a recording, or warp it into a .rbox ROI set"),
     "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),

@@ -1,4 +1,5 @@
-"""Run the daemon (``binpick run --config FILE``): capture → detect → pose → pick selection → publishers.
+"""Run the daemon (``binpick run --config FILE``, ``python -m daemon --config FILE``): capture → detect → pose →
+pick selection → publishers.
 
 Stops cleanly (exit 0) on SIGTERM / Ctrl-C at any moment, during start-up too; reloads the calibration on SIGHUP.
 A broken configuration (exit 2), a missing or corrupt model or calibration, or an address that cannot be bound
@@ -8,31 +9,12 @@ A broken configuration (exit 2), a missing or corrupt model or calibration, or a
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import sys
 import time
 
-from daemon.log_limit import RepeatFilter
+from daemon.log_setup import setup_logging
 from daemon.publish.config import ModbusConfig
 from daemon.signals import Signals
-
-
-class _JsonFormatter(logging.Formatter):
-    """One JSON object per line (for log shippers)."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        return json.dumps({"time": round(record.created, 3), "level": record.levelname.lower(),
-                           "logger": record.name, "message": record.getMessage()})
-
-
-def setup_logging(json_lines: bool, level: str) -> None:
-    """One line per event on stderr: plain for journald (which stamps time itself), or JSON; a message that
-    repeats is written at most once a second, with how many were suppressed."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.addFilter(RepeatFilter(period_s=1.0))
-    handler.setFormatter(_JsonFormatter() if json_lines else logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-    logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler], force=True)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
