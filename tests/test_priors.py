@@ -299,6 +299,6 @@ def test_priors_command_on_rbox_set(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert cli_main(["priors", "--dataset", str(tmp_path / "set"), "--sizes", "90x15", "--strides", "4",
                      "--angle-step", "30"]) == 0
     assert "stride 4: 90x15" in capsys.readouterr().out
-    assert cli_main(["priors", "--dataset", str(tmp_path / "set"), "--strides", "4"]) == 1
+    assert cli_main(["priors", "--dataset", str(tmp_path / "set"), "--strides", "4"]) == 2
     assert "--strides applies to --sizes" in capsys.readouterr().err
     assert cli_main(["priors", "--dataset", str(tmp_path / "missing")]) == 1

@@ -130,7 +130,7 @@ def test_no_frame_before_the_error(tmp_path: Path, monkeypatch: pytest.MonkeyPat
 
 def test_output_must_be_new_or_empty(tmp_path: Path, source: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = write_config(tmp_path, f'[camera.replay]\npath = "{source}"\n')
-    assert record(config, source) == 1
+    assert record(config, source) == 2
     assert "exists and is not an empty folder" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert record(config, tmp_path / "empty", "--frames", "1") == 0
@@ -138,7 +138,7 @@ def test_output_must_be_new_or_empty(tmp_path: Path, source: Path, capsys: pytes
 
 def test_bad_configuration(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = write_config(tmp_path, '[camera]\nbackend = "kinect"\n')
-    assert record(config, tmp_path / "out") == 1
+    assert record(config, tmp_path / "out") == 2
     assert "camera.backend" in capsys.readouterr().err
 
 

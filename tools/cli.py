@@ -3,6 +3,10 @@
 Each subcommand lives in its own module exposing ``configure(parser)`` and ``main(args) -> int``; heavy
 imports (PyTorch for training) stay inside those modules' functions so the runtime never loads them. ``run`` is
 the daemon's own entry point (:mod:`daemon.run`, also ``python -m daemon``).
+
+Every subcommand exits 0 on success, 2 on a usage or configuration error (the command line or the configuration
+file must change: argparse's errors, :class:`UsageError`, ``ConfigError``) and 1 on a runtime failure (missing or
+broken data, model, calibration, camera, network; a check that failed).
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("tools.calibrate.cli", "commission a cell: markers, table, baseline, robot, verify, repeatability"),
     "soak": ("tools.reliability.cli", "reliability: soak the daemon, run the fault matrix (--faults), fuzz (--fuzz)"),
 }
+
+
+class UsageError(Exception):
+    """A command line the subcommand refuses once parsed: exit 2 with the message, as argparse's own errors."""
 
 
 def build_parser(configure: Collection[str] | None = None) -> argparse.ArgumentParser:
@@ -113,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(configure=[chosen] if chosen in COMMANDS else []).parse_args(argv)
     try:
         return int(args._main(args) or 0)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from daemon.atomic import write_bytes_atomic
+from daemon.config import ConfigError, load_config
 from tools.cli import command_line, int_at_least
 from tools.cli import main as cli_main
 from tools.synth.generate import generate
@@ -112,7 +113,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         sets = family_sets(args.only)
-    except FamilyError as e:
+        if args.config:  # before the sets are generated, which takes minutes
+            load_config(args.config)
+    except (FamilyError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     extra = [*(["--model", args.model] if args.model else []), *(["--config", args.config] if args.config else [])]

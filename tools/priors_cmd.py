@@ -53,9 +53,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Print the table (and write ``--json``); a problem is one ``error:`` line on stderr and exit code 1."""
+    """Print the table (and write ``--json``); a problem is one ``error:`` line on stderr and exit code 2 (the
+    options' priors) or 1 (the data set)."""
     try:
         configs = [_config(args, step) for step in args.angle_step]
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
         kind, labels = load_ground_truth(args.dataset, configs[0].image_size, args.frames)
     except (RecordingError, LabelError, OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

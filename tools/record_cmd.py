@@ -8,8 +8,8 @@ written atomically (its JSON last), so the frames written so far stay valid what
 
 It stops after ``--frames N``, at the end of a non-looping replay, or on Ctrl-C; these exit 0. A camera error
 (device lost, no frame within the timeout) or a write error ends it with one ``error:`` line on stderr and
-exit code 1, keeping the frames written so far; so does a configuration error or an output folder that is not
-new or empty. Exit code 2 is a command-line usage error.
+exit code 1, keeping the frames written so far. Exit code 2 is a usage or configuration error (a configuration
+that does not load, an output folder that is not new or empty, a bad option).
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ READ_TIMEOUT_S = 5.0
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``binpick record``."""
-    parser.epilog = ("exit codes: 0 recorded (N frames, end of a replay, or Ctrl-C), 1 configuration, camera or write "
-                     "error (frames written so far are kept), 2 usage error")
+    parser.epilog = ("exit codes: 0 recorded (N frames, end of a replay, or Ctrl-C), 1 camera or write error (frames "
+                     "written so far are kept), 2 usage or configuration error")
     parser.add_argument("--config", type=Path, required=True, metavar="FILE", help="the TOML configuration file")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output recording (new or empty folder)")
     parser.add_argument("--frames", type=int_at_least(1), metavar="N",
@@ -50,11 +50,11 @@ def main(args: argparse.Namespace) -> int:
         config = load_config(args.config)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
     out: Path = args.out
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         print(f"error: {out}: exists and is not an empty folder; record into a new one", file=sys.stderr)
-        return 1
+        return 2
     camera = make_camera(config.camera)
     try:
         camera.open()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tools.cli import command_line, prior_sizes, probability
+from tools.cli import command_line, int_at_least, prior_sizes, probability
 from tools.train.data import MIN_VISIBLE
 
 
@@ -23,7 +23,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int_at_least(1), default=2, help="PyTorch threads")
     parser.add_argument("--angle-step", type=float, default=20.0, help="prior angle step in degrees")
     parser.add_argument("--priors", nargs=2, type=prior_sizes, metavar="LxW,...",
                         help="prior sizes in ROI px on stride 4, then on stride 8, e.g. 76x18,82x9 106x25 "

@@ -75,9 +75,12 @@ def main(args: argparse.Namespace) -> int:
     prompt = Prompter(args.yes)
     try:
         cell = open_cell(args.config, args.recording, args.calibration)
-    except (ConfigError, RecordingError, StepError) as e:
+    except (ConfigError, StepError) as e:  # the configuration, or no --config nor --recording
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except RecordingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print(f"calibrate {args.step} on {cell.source}")
     try:
         report = _run(args, cell, prompt)

@@ -16,7 +16,7 @@ from typing import Any
 
 from daemon.atomic import write_json_atomic
 from daemon.config import ConfigError
-from tools.cli import int_at_least
+from tools.cli import UsageError, int_at_least
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +76,7 @@ def _faults(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
 
     unknown = sorted(set(args.faults) - set(MATRIX))
     if unknown:
-        raise SystemExit(f"error: unknown rows {unknown}; rows: {', '.join(MATRIX)}")
+        raise UsageError(f"unknown rows {unknown}; rows: {', '.join(MATRIX)}")
 
     def show(row: Row) -> None:
         print(f"{'PASS' if row.passed else 'FAIL'}  {row.fault} ({row.seconds:.1f} s)\n      {row.observed}\n"

@@ -12,6 +12,7 @@ import sys
 import time
 
 from daemon.config import ConfigError, load_config
+from tools.cli import int_at_least
 from tools.synth.generate import generate
 from tools.synth.presets import FAMILIES, PRESETS, FamilyError, with_families
 
@@ -49,7 +50,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "that axis's ranges)")
     parser.add_argument("--exclude", type=_selection, action="append", default=[], metavar="AXIS=NAME[,NAME]",
                         help="never draw these families (repeatable)")
-    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument("--workers", type=int_at_least(1), default=1, help="parallel worker processes (default 1)")
     parser.add_argument("--config", help="take the board (markers, dictionary, size) and ROI size from this config")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -76,7 +77,7 @@ def main(args: argparse.Namespace) -> int:
             cfg = load_config(args.config)
         except ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
-            return 1
+            return 2
         board, roi = cfg.board, cfg.roi.size_px
     start = time.perf_counter()
     objects = generate(args.out, args.frames, args.seed, preset, board, workers=args.workers,
