@@ -15,7 +15,7 @@ from daemon.config import load_config
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card
 from daemon.markers import BoardPose, roi_homography
-from daemon.perception import perception_for
+from daemon.perception import Perception
 from daemon.pose.metric import metric_poses
 from daemon.pose.tuning import DEFAULT_TUNING, PoseTuning, class_tunings
 from daemon.recording import Recording
@@ -79,10 +79,11 @@ def test_the_cards_tuning_reaches_the_pose_and_the_configurations_replaces_it(sc
     assert load_card(card_path(model)).pose_tuning == {"pen": BLIND}
     f = Recording(scene).read(0)
     detector = Detector(model)
-    card_only = perception_for(load_config(_config(tmp_path, model)), detector).process(f.color, f.depth, f.K)
+    card_only = Perception.from_config(load_config(_config(tmp_path, model)), detector=detector).process(
+        f.color, f.depth, f.K)
     assert card_only.poses and all(p.low_confidence for p in card_only.poses)
     cfg = _config(tmp_path, model, "[pose.tuning.pen]\nend_search_mm = 20.0\n")
-    configured = perception_for(load_config(cfg), detector).process(f.color, f.depth, f.K)
+    configured = Perception.from_config(load_config(cfg), detector=detector).process(f.color, f.depth, f.K)
     assert configured.poses and not any(p.low_confidence for p in configured.poses)
 
 
@@ -112,6 +113,6 @@ def test_a_tuning_for_a_class_the_model_does_not_detect_is_refused(tmp_path: Pat
     ``config check`` refuse it, naming the key and the model's card."""
     cfg = _config(tmp_path, MODEL, "[pose.tuning.pens]\nend_search_mm = 25.0\n")
     with pytest.raises(ModelError, match=r"pose\.tuning\.pens .*no class 'pens'.*binpick-pens\.int8\.json: pen\)"):
-        perception_for(load_config(cfg), Detector(MODEL))
+        Perception.from_config(load_config(cfg), detector=Detector(MODEL))
     assert cli(["config", "check", str(cfg)]) == 2
     assert "pose.tuning.pens" in capsys.readouterr().err
