@@ -269,6 +269,27 @@ def test_bench_writes_the_formats_report(tmp_path: Path) -> None:
     assert set(report["cpu"]) == {"model", "vnni", "avx2"} and report["cpu"]["model"]
 
 
+def test_bench_times_a_baseline_model_in_the_same_run(tmp_path: Path) -> None:
+    from tools.cli import main as cli
+
+    generate(tmp_path / "rec", 2, seed=5, preset="paper", progress=False)
+    out, fp32 = tmp_path / "bench.json", SHIPPED.with_name("binpick-pens.onnx")
+    assert cli(["bench", "--dataset", str(tmp_path / "rec"), "--model", str(SHIPPED), "--baseline", str(fp32),
+                "--json", str(out), "--frames", "6"]) == 0
+    import json
+
+    report = json.loads(out.read_text())
+    base = report["baseline"]
+    assert report["model"] == str(SHIPPED) and report["precision"] == "int8"
+    assert base["model"] == str(fp32) and base["precision"] == "fp32" and base["fps"] > 0
+    assert set(base["stages_ms"]) == set(report["stages_ms"])
+    assert report["total_ms_median_minus_baseline"] == pytest.approx(
+        report["stages_ms"]["total"]["median"] - base["stages_ms"]["total"]["median"], abs=1e-3)
+    assert cli(["bench", "--dataset", str(tmp_path / "rec"), "--baseline", str(tmp_path / "none.onnx"),
+                "--json", str(tmp_path / "b2.json"), "--frames", "2"]) == 1  # a missing model: a runtime failure
+    assert not (tmp_path / "b2.json").exists()
+
+
 def test_bench_names_the_cpu_and_whether_it_has_vnni() -> None:
     from daemon.detect.cpu import cpu_summary
 
