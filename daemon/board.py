@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -56,7 +57,7 @@ class Board:
             out.append(("markers", f"markers {missing} missing; IDs 0..3 define the ROI"))
         return out
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         """The recording.json ``board`` object."""
         return {
             "dictionary": self.dictionary,

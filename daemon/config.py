@@ -15,7 +15,7 @@ import tomllib
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 from daemon.board import Board
 from daemon.constraints import (
@@ -34,7 +34,10 @@ from daemon.picking import PickRules
 from daemon.pose import PART_LENGTH_MM, PART_THICKNESS_MM
 from daemon.publish.config import ModbusConfig
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 class ConfigError(ValueError):
@@ -277,7 +280,7 @@ def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", ba
     if not isinstance(data, dict):
         raise ConfigError(file, key, f"expected a table, got {_kind(data)}")
     hints = get_type_hints(cls, include_extras=True)
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         where = f"{key}.{unknown[0]}" if key else unknown[0]
@@ -296,7 +299,7 @@ def from_mapping(cls: type[T], data: Any, *, file: str | Path, key: str = "", ba
         raise ConfigError(file, key, str(e)) from None
     if base_dir is not None:  # defaults of omitted keys are relative to the configuration file too
         rebased = {name: _rebase_paths(getattr(obj, name), base_dir) for name in fields if name not in data}
-        obj = dataclasses.replace(obj, **rebased)  # type: ignore[type-var]
+        obj = dataclasses.replace(obj, **rebased)
     return obj
 
 
@@ -304,7 +307,7 @@ def _rebase_paths(value: Any, base_dir: Path) -> Any:
     if isinstance(value, Path):
         return value if value.is_absolute() else base_dir / value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return dataclasses.replace(value, **{f.name: _rebase_paths(getattr(value, f.name), base_dir)  # type: ignore[type-var]
+        return dataclasses.replace(value, **{f.name: _rebase_paths(getattr(value, f.name), base_dir)
                                              for f in dataclasses.fields(value) if f.init})
     return value
 
@@ -319,7 +322,7 @@ def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path 
             if isinstance(rule, Constraint) and (problem := rule.problem(converted)) is not None:
                 raise ConfigError(file, key, problem)
         return converted
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return from_mapping(tp, value, file=file, key=key, base_dir=base_dir)
     if origin in (Union, types.UnionType):
         if (value is None or value == "") and type(None) in args:  # TOML has no null: "" means none

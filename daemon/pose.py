@@ -277,7 +277,7 @@ def end_covered(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expect
     """Whether a higher object lies over the part's end near ``expected_mm`` (> 0): samples (as in
     :func:`find_end`) more than half a thickness above its top from ``COVER_CHECK_MM`` inside that end on."""
     over = (dh_mm > thickness_mm / 2) & (s_mm > expected_mm - COVER_CHECK_MM) & (s_mm < expected_mm + END_SEARCH_MM)
-    return np.count_nonzero(over) >= MIN_END_SAMPLES
+    return bool(np.count_nonzero(over) >= MIN_END_SAMPLES)
 
 
 def find_end(s_mm: np.ndarray, dh_mm: np.ndarray, thickness_mm: float, expected_mm: float) -> float | None:
@@ -585,7 +585,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     part's height, its middle moved along the axis to where the part's ends in the depth put it
     (:func:`middle_offset`, with the depth past the strip from ``points_past`` where it needs it)."""
     centre_dir, end_dirs = rays[:1], rays[1:]
-    low = np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share
+    low = bool(np.count_nonzero(keep) < MIN_DEPTH_PIXELS or share < min_valid_share)
     slope = length = 0.0
     if low:
         h = fallback_height_mm
@@ -666,8 +666,9 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     rough = rough_heights([highest_first(k, first) for k in range(len(boxes))])
     poses = []
     for k, (p, pts) in enumerate(zip(patches, points, strict=True)):
-        above = [m for m in highest_first(k, rough) if rough[others[k][m]] is not None
-                 and (rough[k] is None or rough[others[k][m]] > rough[k] + part_thickness_mm / 2)]
+        own = rough[k]
+        above = [m for m in highest_first(k, rough) if (other := rough[others[k][m]]) is not None
+                 and (own is None or other > own + part_thickness_mm / 2)]
         keep, share = p.select(above)
         poses.append(_pose_from_depth(origin, rays[k], pts, keep, share,
                                       fallback_height_mm=fallback_height_mm, part_thickness_mm=part_thickness_mm,

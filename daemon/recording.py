@@ -42,7 +42,7 @@ class CameraInfo:
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
     depth_unit_mm: float = 1.0
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"width": self.width, "height": self.height, "K": np.asarray(self.K, float).tolist(),
                 "dist": np.asarray(self.dist, float).tolist(), "depth_unit_mm": self.depth_unit_mm}
 
@@ -56,7 +56,7 @@ class RecordingInfo:
     board: Board
     roi_size_px: int = 300
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"format": FORMAT, "source": self.source, "camera": self.camera.to_json(),
                 "board": self.board.to_json(), "roi": {"size_px": self.roi_size_px}}
 
@@ -76,7 +76,7 @@ class GroundTruthObject:
         """PASCAL VOC 'difficult': less than half of the object is visible."""
         return self.visible_fraction < 0.5
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"rbox": [round(float(v), 3) for v in self.rbox]}
         if self.position_mm is not None:
             out["position_mm"] = [round(float(v), 3) for v in self.position_mm]
@@ -242,7 +242,7 @@ class Recording:
         if img is None:
             raise RecordingError(path, "not a readable PNG image")
         if img.dtype != dtype:
-            bits = {np.uint8: 8, np.uint16: 16}[dtype]
+            bits = 8 * np.dtype(dtype).itemsize
             raise RecordingError(path, f"expected {bits}-bit samples, got {img.dtype}")
         got = 1 if img.ndim == 2 else img.shape[2]
         if got != channels:

@@ -277,7 +277,7 @@ class Service:
                                    {"state": cycle.state.name, "message": cycle.message,
                                     "targets": [t.to_json() for t in cycle.targets]})
         for publisher in self.publishers:
-            publisher.publish(cycle)
+            publisher.publish(cycle)  # type: ignore[arg-type]  # its targets all have a rank (None: rejected only)
         for listener in self.listeners:
             listener(cycle)
         self._heartbeat()
@@ -379,7 +379,7 @@ def _annotate(result: PerceptionResult, targets: list[Target], rejected: list[Ta
                       labels=[t.reason.label if t.reason is not None else "" for t in rejected])
     order = np.array([t.rbox_roi for t in targets]).reshape(-1, 5)
     img = draw_rboxes(img, scale_rboxes(order, 2.0), color=GREEN, thickness=2,
-                      labels=[str(t.rank + 1) for t in targets])
+                      labels=[str(rank + 1) for rank in range(len(targets))])
     put_label(img, f"{state.name}  {result.timings_ms.get('total', 0):.1f} ms", (8, 22),
               YELLOW if state is not State.READY else GREEN, size=0.6)
     return img

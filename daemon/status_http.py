@@ -312,7 +312,7 @@ class StatusServer:
         thread.join(timeout=1.0)
 
 
-_PAGE = """<!doctype html>
+_PAGE: bytes = """<!doctype html>
 <html lang="en">
 <head>
 <meta charset="utf-8">

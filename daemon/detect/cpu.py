@@ -16,7 +16,7 @@ CPUINFO = Path("/proc/cpuinfo")
 
 def cpu_summary(cpuinfo: str) -> dict[str, Any]:
     """``{"model", "vnni", "avx2"}`` of the first processor in ``/proc/cpuinfo`` text ("unknown" without it)."""
-    fields = {}
+    fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         key, sep, value = line.partition(":")
         if not sep:

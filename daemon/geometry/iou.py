@@ -63,11 +63,11 @@ def _clip_half_plane(x: np.ndarray, y: np.ndarray, count: np.ndarray,
     n_out = n_slots + 1
     nxt = np.arange(1, n_slots + 1) % n_slots  # each slot's successor (cheaper than np.roll on small arrays)
     dist_nxt = dist[:, nxt]
-    emit = np.empty((n_pairs, n_slots, 2), dtype=bool)  # per edge: its start vertex, then its crossing point
-    emit[..., 0] = (np.arange(n_slots) < count[:, None]) & (dist >= 0.0)
-    emit[..., 1] = cross = dist * dist_nxt < 0.0
+    per_edge = np.empty((n_pairs, n_slots, 2), dtype=bool)  # per edge: its start vertex, then its crossing point
+    per_edge[..., 0] = (np.arange(n_slots) < count[:, None]) & (dist >= 0.0)
+    per_edge[..., 1] = cross = dist * dist_nxt < 0.0
     t = dist / np.where(cross, dist - dist_nxt, 1.0)
-    emit = emit.reshape(n_pairs, 2 * n_slots)
+    emit = per_edge.reshape(n_pairs, 2 * n_slots)
     rank = np.cumsum(emit, axis=1)
     slot = np.minimum(np.where(emit, rank - 1, n_out), n_out)  # slot n_out collects what is not emitted
     rows = np.arange(n_pairs)[:, None]

@@ -69,9 +69,10 @@ def _greedy(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, vote_iou:
     order = np.argsort(-s, kind="stable")
     b, cls = b[order], cls[order]
     unsure = s[order] <= sure_score
-    looser = unsure_iou is not None and unsure_iou != iou_threshold and bool(unsure.any())  # the daemon's are all sure
-    thresholds = (iou_threshold,) if vote_iou is None else (iou_threshold, vote_iou)
-    if looser:
+    thresholds: tuple[float, ...] = (iou_threshold,) if vote_iou is None else (iou_threshold, vote_iou)
+    looser = False  # a looser threshold for the unsure boxes (the daemon's are all sure)
+    if unsure_iou is not None and unsure_iou != iou_threshold and unsure.any():
+        looser = True
         thresholds += (unsure_iou,)
     alive = np.ones(len(b), dtype=bool)
     voting = vote_iou is not None

@@ -17,14 +17,21 @@ STATUS_NONE, STATUS_OFFERED, STATUS_ACKED = 0, 1, 2
 
 
 class TargetLike(Protocol):
-    """What the handshake needs from a pick target (daemon.picking's targets fit)."""
+    """What the handshake needs from a pick target (daemon.service's targets fit); read-only, so that a target's
+    own narrower types (a tuple for the position) fit too."""
 
-    rank: int
-    class_id: int
-    position_mm: Sequence[float]
-    yaw_deg: float
-    score: float
-    low_confidence: bool
+    @property
+    def rank(self) -> int: ...
+    @property
+    def class_id(self) -> int: ...
+    @property
+    def position_mm(self) -> Sequence[float]: ...
+    @property
+    def yaw_deg(self) -> float: ...
+    @property
+    def score(self) -> float: ...
+    @property
+    def low_confidence(self) -> bool: ...
 
 
 @dataclass(frozen=True)

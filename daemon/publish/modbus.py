@@ -10,6 +10,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from pymodbus.constants import ExcCodes
 from pymodbus.datastore import ModbusServerContext
@@ -168,7 +169,7 @@ class _AllowHandler(ServerRequestHandler):
         if not self.server.admit(self):
             transport.abort()  # type: ignore[attr-defined]
 
-    def callback_data(self, data: bytes, addr: tuple | None = None) -> int:
+    def callback_data(self, data: bytes, addr: tuple[Any, ...] | None = None) -> int:
         """Bytes from the client: it is in use (not idle), then pymodbus decodes them."""
         self.server.table.seen(self, time.monotonic())
         return super().callback_data(data, addr)

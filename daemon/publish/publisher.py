@@ -18,12 +18,17 @@ from daemon.states import State
 class CycleLike(Protocol):
     """What publishers need from a pipeline cycle (daemon.service's cycle fits)."""
 
-    state: State
-    message: str
-    targets: Sequence[TargetLike]
-    number: int
-    captured_at: float
-    """When its frame was taken (monotonic s)."""
+    @property
+    def state(self) -> State: ...
+    @property
+    def message(self) -> str: ...
+    @property
+    def targets(self) -> Sequence[TargetLike]: ...
+    @property
+    def number(self) -> int: ...
+    @property
+    def captured_at(self) -> float:
+        """When its frame was taken (monotonic s)."""
 
 
 class Publisher(Protocol):
