@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from daemon.board import Board
 from daemon.calibration import Calibration, RobotTransform, load_calibration, save_calibration

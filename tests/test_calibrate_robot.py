@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_rtde_emulator import Emulator, ur_rtde  # noqa: F401 (fixture)
+from helpers.rtde_emulator import Emulator
 
 from daemon.board import Board
 from daemon.calibration import load_calibration
@@ -70,7 +70,7 @@ def jog_on_prompt(monkeypatch: pytest.MonkeyPatch, emu: Emulator, poses: dict[st
     return asked
 
 
-def test_tcp_read_from_the_emulated_controller(ur_rtde: None, tmp_path: Path,  # noqa: F811
+def test_tcp_read_from_the_emulated_controller(ur_rtde: None, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     emu = Emulator("127.0.0.11", tmp_path / "state.json")
     try:
@@ -95,7 +95,7 @@ def test_tcp_read_from_the_emulated_controller(ur_rtde: None, tmp_path: Path,  #
         emu.stop()
 
 
-def test_an_unreachable_robot_fails_with_the_reason(ur_rtde: None, tmp_path: Path,  # noqa: F811
+def test_an_unreachable_robot_fails_with_the_reason(ur_rtde: None, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(builtins, "input", lambda prompt="": "")
     cfg = tmp_path / "cell.toml"

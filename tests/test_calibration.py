@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from daemon.calibration import (
     Calibration,

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import get_type_hints
 
 import pytest
-from conftest import free_port
+from helpers.processes import free_port
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 

@@ -21,9 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, free_port, sigterm
+from helpers.chromium import run_chromium
+from helpers.env import PROJECT_ROOT
+from helpers.processes import free_port, sigterm
 from pymodbus.client import ModbusTcpClient
-from test_status_http import run_chromium
 
 from daemon.calibration import Calibration, MarkerBaseline, RobotTransform, save_calibration
 from daemon.camera.replay import ReplayCamera, ReplayFaults

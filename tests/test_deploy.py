@@ -19,7 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import PROJECT_ROOT, free_port, sigterm
+from helpers.env import PROJECT_ROOT
+from helpers.processes import free_port, sigterm
 
 from daemon.publish.config import ModbusConfig
 from daemon.states import State

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from conftest import PROJECT_ROOT, skip_or_fail
+from helpers.env import PROJECT_ROOT, skip_or_fail
 
 from tools.cli import COMMANDS
 

@@ -21,7 +21,7 @@ import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
-from conftest import PROJECT_ROOT, skip_or_fail
+from helpers.env import PROJECT_ROOT, skip_or_fail
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 

@@ -1,11 +1,11 @@
-"""The shared fixtures in conftest.py: absent real data or tools skip locally and fail under CI=true."""
+"""The shared fixtures (tests/conftest.py, tests/helpers/env.py): absent data or tools skip locally, fail under CI."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
 import pytest
-from conftest import real_recording  # tests/ is on sys.path (pytest rootdir-relative imports)
+from helpers.env import real_recording
 
 
 @pytest.mark.parametrize(("ci", "outcome"), [("true", pytest.fail.Exception), ("", pytest.skip.Exception),

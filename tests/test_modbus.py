@@ -8,14 +8,15 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, free_port
+from helpers.env import PROJECT_ROOT
+from helpers.modbus import UNIT, Cycle, Tgt
+from helpers.processes import free_port
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
 from daemon.calibration import RobotTransform
@@ -26,34 +27,7 @@ from daemon.publish.modbus import ModbusPublisher
 from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
 from daemon.states import State
 
-UNIT = 1
 F = reg.FIELDS
-
-
-@dataclass
-class Tgt:
-    """A pick target as the pipeline hands it over."""
-
-    position_mm: tuple[float, float, float]
-    rank: int = 0
-    class_id: int = 1
-    yaw_deg: float = 12.34
-    score: float = 0.9
-    low_confidence: bool = False
-
-
-@dataclass
-class Cycle:
-    """A pipeline cycle as publish() reads it."""
-
-    number: int
-    targets: list[Tgt] = field(default_factory=list)
-    state: State = State.READY
-    message: str = ""
-    not_pickable: int = 0
-    not_pickable_reason: int = 0
-
-
 
 
 @pytest.fixture

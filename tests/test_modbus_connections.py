@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import free_port
+from helpers.processes import free_port
 from pymodbus.client import ModbusTcpClient
 
 from daemon.config import ConfigError, load_config

@@ -6,9 +6,9 @@ from __future__ import annotations
 import threading
 import time
 
-from conftest import free_port
+from helpers.modbus import UNIT, Cycle, Tgt
+from helpers.processes import free_port
 from pymodbus.client import ModbusTcpClient
-from test_modbus import UNIT, Cycle, Tgt
 
 from daemon.publish import registers as reg
 from daemon.publish.config import ModbusConfig

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from daemon.config import load_config
 from daemon.detect.model_card import ModelError

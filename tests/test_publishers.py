@@ -12,9 +12,10 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from conftest import PROJECT_ROOT, free_port
+from helpers.env import PROJECT_ROOT
+from helpers.processes import free_port
+from helpers.rtde_emulator import Emulator
 from pymodbus.client import ModbusTcpClient
-from test_rtde_emulator import Emulator, ur_rtde  # noqa: F401 (fixture)
 
 from daemon.calibration import Calibration, RobotTransform, save_calibration
 from daemon.camera.base import Camera, CameraDisconnected, CameraError, Frame
@@ -138,7 +139,7 @@ def until(condition: Callable[[], object], seconds: float, what: str) -> None:
 
 
 def test_during_a_camera_fault_the_robot_gets_no_new_target_and_sees_the_state(
-        ur_rtde: None, scene: Path, tmp_path: Path, running: Callable[..., Service]) -> None:  # noqa: F811
+        ur_rtde: None, scene: Path, tmp_path: Path, running: Callable[..., Service]) -> None:
     emu = Emulator("127.0.0.13", tmp_path / "state.json")
     unplugged = threading.Event()
     try:
@@ -188,7 +189,7 @@ def read_modbus(port: int) -> dict[str, float]:
 
 
 def test_a_new_robot_calibration_reaches_modbus_and_rtde_together_and_a_bad_one_neither(
-        ur_rtde: None, scene: Path, tmp_path: Path, running: Callable[..., Service]) -> None:  # noqa: F811
+        ur_rtde: None, scene: Path, tmp_path: Path, running: Callable[..., Service]) -> None:
     emu = Emulator("127.0.0.14", tmp_path / "state.json")
     port = free_port()
     try:
@@ -230,7 +231,7 @@ def test_a_new_robot_calibration_reaches_modbus_and_rtde_together_and_a_bad_one_
         emu.stop()
 
 
-def test_with_modbus_and_rtde_on_no_part_goes_to_both(ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+def test_with_modbus_and_rtde_on_no_part_goes_to_both(ur_rtde: None, tmp_path: Path) -> None:
     """A PLC and a robot pick from one bin through their own handshakes; picked parts leave the bin."""
     emu = Emulator("127.0.0.15", tmp_path / "state.json")
     arbiter = Arbiter()

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_camera_backends import FakeQueueException, K, fake_depthai, oak_group
+from helpers.fake_cameras import FakeQueueException, K, fake_depthai, oak_group
 
 from daemon.board import Board
 from daemon.recording import Recording

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from tools.cli import main
 from tools.reliability.plc import check_acks

@@ -1,4 +1,4 @@
-"""The emulated UR controller (tests/rtde_emulator.py) against raw RTDE packets and the real ur_rtde 1.6.5.
+"""The emulated UR controller (tests/helpers/rtde_emulator.py) against raw RTDE packets and the real ur_rtde 1.6.5.
 
 The emulator always runs in its own process (ur_rtde holds the GIL while connecting) and every ur_rtde call
 runs in a child interpreter with a timeout (a silent controller can freeze the caller; destroying an interface
@@ -16,63 +16,16 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import skip_or_fail
-from rtde_emulator import HEADER, ControlClient, packet, run_emulator
+from helpers.rtde_emulator import HEADER, ControlClient, Emulator, packet, run_emulator
 
-EMULATOR = Path(__file__).resolve().parent / "rtde_emulator.py"
 CHILD_TIMEOUT = 15.0
 
 pytestmark = pytest.mark.timeout(20)
-
-
-class Emulator:
-    """A running emulator process on one loopback address, with its side channel."""
-
-    def __init__(self, host: str, state_file: Path) -> None:
-        """Start ``tests/rtde_emulator.py`` on ``host`` and wait (bounded) for its READY line."""
-        self.host = host
-        self.state_file = state_file
-        self.proc = subprocess.Popen(
-            [sys.executable, str(EMULATOR), "--host", host, "--state-file", str(state_file), "--rate", "50"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], 5.0)
-        line = self.proc.stdout.readline() if ready else ""
-        if not line.startswith("READY"):
-            self.stop()
-            raise RuntimeError(f"emulator on {host} did not start: {line!r} {self.proc.stderr.read()!r}")
-        self.control = ControlClient(host)
-
-    def wait_inputs(self, ready: Callable[[dict[str, Any]], bool], timeout: float = 5.0) -> dict[str, Any]:
-        """Poll the emulator's input store (bounded) until ``ready(inputs)``; return the last inputs seen."""
-        deadline = time.monotonic() + timeout
-        inputs: dict[str, Any] = self.control.state()["inputs"]
-        while not ready(inputs) and time.monotonic() < deadline:
-            time.sleep(0.02)
-            inputs = self.control.state()["inputs"]
-        return inputs
-
-    def stop(self) -> None:
-        """Terminate the emulator process (kill it if it does not exit within 3 s)."""
-        if hasattr(self, "control"):
-            self.control.close()
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=3)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=3)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                stream.close()
 
 
 def start_emulator(host: str, tmp_path: Path) -> Iterator[Emulator]:
@@ -94,16 +47,6 @@ def emulator2(tmp_path: Path) -> Iterator[Emulator]:
 def emulator3(tmp_path: Path) -> Iterator[Emulator]:
     """Emulator on 127.0.0.3."""
     yield from start_emulator("127.0.0.3", tmp_path)
-
-
-@pytest.fixture
-def ur_rtde() -> None:
-    """Require the real ur_rtde (``pip install -e '.[robot]'``): skip locally, fail under CI."""
-    try:
-        import rtde_io  # noqa: F401
-        import rtde_receive  # noqa: F401
-    except ImportError as exc:
-        skip_or_fail(f"ur_rtde not importable ({exc}); install the 'robot' extra: pip install -e '.[robot]'")
 
 
 CHILD_PRELUDE = """

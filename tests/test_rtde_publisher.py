@@ -8,7 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from test_rtde_emulator import Emulator, ur_rtde  # noqa: F401 (fixture)
+from helpers.rtde_emulator import Emulator
 
 from daemon.calibration import RobotTransform
 from daemon.config import RtdeConfig
@@ -37,7 +37,7 @@ def publish_until(pub: RtdePublisher, make: object, done: object, seconds: float
     raise AssertionError("condition not reached")
 
 
-def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_path: Path) -> None:
     emu = Emulator("127.0.0.5", tmp_path / "state.json")
     pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.5", restart_s=0.2), IDENTITY)
     try:
@@ -61,7 +61,7 @@ def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_pa
         emu.stop()
 
 
-def test_a_lost_controller_is_reported_and_reconnected(ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+def test_a_lost_controller_is_reported_and_reconnected(ur_rtde: None, tmp_path: Path) -> None:
     emu = Emulator("127.0.0.6", tmp_path / "state.json")
     pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.6", timeout_s=1.0, restart_s=0.5), IDENTITY)
     make = lambda n: cycle(n, (200.0, 100.0, 20.0))  # noqa: E731
@@ -80,7 +80,7 @@ def test_a_lost_controller_is_reported_and_reconnected(ur_rtde: None, tmp_path: 
         emu.stop()
 
 
-def test_the_pipeline_never_waits_for_the_robot(ur_rtde: None) -> None:  # noqa: F811
+def test_the_pipeline_never_waits_for_the_robot(ur_rtde: None) -> None:
     """No controller at all on this address: publish() returns at once while the robot thread retries."""
     pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.7", timeout_s=0.5, restart_s=0.2), IDENTITY)
     pub.start()
@@ -99,7 +99,7 @@ def test_the_pipeline_never_waits_for_the_robot(ur_rtde: None) -> None:  # noqa:
         pub.stop()
 
 
-def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: None) -> None:  # noqa: F811
+def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: None) -> None:
     """The freeze case of DESIGN.md: the worker hangs in ur_rtde's constructor; it is killed, not waited on."""
     import socket
 
@@ -124,7 +124,7 @@ def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: Non
 
 
 def test_100_targets_across_a_controller_and_a_daemon_restart_are_each_picked_once_in_order(
-        ur_rtde: None, tmp_path: Path) -> None:  # noqa: F811
+        ur_rtde: None, tmp_path: Path) -> None:
     """The robot program (this test) picks what the daemon publishes; picked parts leave the bin."""
     bin_ = [(100.0 + 4 * i, 50.0 + 40 * (i % 5), 20.0) for i in range(100)]  # 100 parts, ≥ 20 mm apart
     picked: list[tuple[float, float, float]] = []

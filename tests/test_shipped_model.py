@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from daemon.annotate import GREEN, YELLOW, draw_rboxes, scale_rboxes
 from daemon.config import Config

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import re
 import socket
-import subprocess
 import threading
 import time
 import urllib.error
@@ -18,6 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from helpers.chromium import run_chromium
 
 from daemon.annotate import draw_rboxes
 from daemon.status_http import WORKERS, Metric, StatusServer, render_metrics
@@ -357,18 +357,6 @@ def test_stop_is_prompt_with_every_worker_busy_and_clients_waiting(source: FakeS
         blocking.release.set()
         for s in waiting:
             s.close()
-
-
-def run_chromium(chromium: str, tmp_path: Path, url: str, *args: str) -> subprocess.CompletedProcess[str]:
-    """Headless Chromium on ``url`` with its own profile; fails the test if it does not finish in 60 s."""
-    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--no-proxy-server", "--disable-dev-shm-usage", "--hide-scrollbars",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1280,900", "--virtual-time-budget=3000",
-           *args, url]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
-    assert result.returncode == 0, result.stderr[-2000:]
-    return result
 
 
 def test_page_in_chromium(server: StatusServer, tmp_path: Path, require_tool: Callable[[str], str]) -> None:

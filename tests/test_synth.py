@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synth_check import check_recording
+from helpers.synth_check import check_recording
 
 from daemon.board import Board
 from daemon.recording import Recording

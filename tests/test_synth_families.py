@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from synth_check import check_recording
+from helpers.synth_check import check_recording
 
 from daemon.board import Board
 from daemon.recording import Recording

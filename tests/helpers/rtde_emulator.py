@@ -3,7 +3,7 @@
 Run it in its own process, never as a thread of the process that uses ``ur_rtde`` (its constructors hold the
 GIL while connecting)::
 
-    python tests/rtde_emulator.py --host 127.0.0.2 --port 30004 --control-port 30005 --state-file state.json
+    python tests/helpers/rtde_emulator.py --host 127.0.0.2 --port 30004 --control-port 30005 --state-file state.json
 
 or ``multiprocessing.get_context("spawn").Process(target=run_emulator, args=("127.0.0.2",))``.
 
@@ -11,6 +11,8 @@ Side channel for tests and the "robot program": a JSON-lines TCP server on ``hos
 ``{"op": "state"}`` → ``{"inputs": {...}, "outputs": {...}, "clients": n, "packets": n}`` and
 ``{"op": "set", "outputs": {"output_int_register_36": 7}}`` → ``{"ok": true}``. With ``--state-file`` the
 same state is also written atomically (JSON) whenever a client writes inputs.
+
+Tests start it with :class:`Emulator` (its own process, bounded start-up and stop).
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ import os
 import select
 import socket
 import struct
+import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -464,8 +468,54 @@ class ControlClient:
             self.sock.close()
 
 
+class Emulator:
+    """A running emulator process on one loopback address, with its side channel."""
+
+    def __init__(self, host: str, state_file: Path) -> None:
+        """Start this emulator on ``host`` and wait (bounded) for its READY line."""
+        self.host = host
+        self.state_file = state_file
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--host", host, "--state-file", str(state_file),
+             "--rate", "50"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], 5.0)
+        line = self.proc.stdout.readline() if ready else ""
+        if not line.startswith("READY"):
+            self.stop()
+            raise RuntimeError(f"emulator on {host} did not start: {line!r} {self.proc.stderr.read()!r}")
+        self.control = ControlClient(host)
+
+    def wait_inputs(self, ready: Callable[[dict[str, Any]], bool], timeout: float = 5.0) -> dict[str, Any]:
+        """Poll the emulator's input store (bounded) until ``ready(inputs)``; return the last inputs seen."""
+        deadline = time.monotonic() + timeout
+        inputs: dict[str, Any] = self.control.state()["inputs"]
+        while not ready(inputs) and time.monotonic() < deadline:
+            time.sleep(0.02)
+            inputs = self.control.state()["inputs"]
+        return inputs
+
+    def stop(self) -> None:
+        """Terminate the emulator process (kill it if it does not exit within 3 s)."""
+        if hasattr(self, "control"):
+            self.control.close()
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=3)
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Command line: ``python tests/rtde_emulator.py --host 127.0.0.2``."""
+    """Command line: ``python tests/helpers/rtde_emulator.py --host 127.0.0.2``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.2")
     parser.add_argument("--port", type=int, default=30004)

@@ -1,4 +1,4 @@
-"""Independent consistency check of a generated recording (used by tests/test_synth.py).
+"""Independent consistency check of a generated recording (tests/test_synth.py, tests/test_synth_families.py).
 
 Uses cv2.aruco directly (not the daemon's marker code) and the true camera pose stored with each frame.
 """
