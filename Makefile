@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint model families clean install
+.PHONY: demo test test-all lint model families clean install
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (binpick needs Python >= 3.11)"; exit 1; }
@@ -16,9 +16,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/binpick run --config config/demo.toml --print-targets
 
+# `make test`: ruff, mypy on daemon/ and the fast tests, one test file per core (under 2 minutes). `make test-all`,
+# what CI runs: the same checks, then every test one at a time, the soak, load, fuzz, browser and long end-to-end
+# ones (marked slow) too, so that nothing else shares the cores their time bounds count on.
+PYTEST_ARGS ?= -m "not slow" -n auto --dist loadfile
+test-all: PYTEST_ARGS =
+test-all: test
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/mypy
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 # Reproduce the shipped model from scratch: generate the data, train (about 45 + 10 min on 2 cores, the second stage the 10), export, evaluate.
 # A model for cells where colour contrast can vanish (black or grey bins, dim light) adds `--colour-dropout 0.3`

@@ -140,6 +140,7 @@ def test_mbpoll_sees_the_target_sequence_number(daemon_run: dict, require_tool: 
     assert int(line.split(":")[1].split()[0]) == daemon_run["registers"]["target_seq"] != 0
 
 
+@pytest.mark.slow
 def test_status_page_of_the_running_daemon_in_chromium(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
     require_tool("chromium")
     dom = daemon_run["page"]["dom"]

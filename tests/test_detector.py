@@ -76,6 +76,7 @@ def _roi_and_height(data: Path, index: int = 0) -> tuple[np.ndarray, np.ndarray]
     return warp_roi(frame.color, view.H, 300), roi_height_map(frame.depth, view.H, frame.K, view.pose, 300)
 
 
+@pytest.mark.slow
 def test_the_second_stage_trains_and_is_named_in_both_cards(tiny_rebox: dict[str, Path]) -> None:
     history = json.loads((tiny_rebox["run"] / "history.json").read_text())
     assert history[-1]["train_loss"] < history[0]["train_loss"]
@@ -86,6 +87,7 @@ def test_the_second_stage_trains_and_is_named_in_both_cards(tiny_rebox: dict[str
     assert "binpick train-rebox" not in cards[0].training["command"]  # the first stage's provenance is kept
 
 
+@pytest.mark.slow
 def test_the_second_stage_runs_in_the_detector_as_in_pytorch(tiny: dict[str, Path],
                                                             tiny_rebox: dict[str, Path]) -> None:
     from daemon.detect.rebox import box_crops
@@ -114,6 +116,7 @@ def test_the_second_stage_runs_in_the_detector_as_in_pytorch(tiny: dict[str, Pat
     assert len(cycle.detections) > 0 and cycle.timings_ms["infer"] > 0
 
 
+@pytest.mark.slow
 def test_a_colour_only_first_stage_takes_a_second_stage(tiny: dict[str, Path], tiny_rebox: dict[str, Path],
                                                         tmp_path: Path) -> None:
     """The height map goes to the second stage only: the colour network is run without it."""
@@ -128,6 +131,7 @@ def test_a_colour_only_first_stage_takes_a_second_stage(tiny: dict[str, Path], t
     np.testing.assert_array_equal(got.boxes, expected.boxes)
 
 
+@pytest.mark.slow
 def test_runtime_refuses_a_bad_second_stage(tiny_rebox: dict[str, Path], tmp_path: Path) -> None:
     model = _copy_model(tiny_rebox["fp32"], tmp_path / "a")
     with pytest.raises(ModelError, match=r"second-stage \(rebox\) model file missing"):
@@ -145,6 +149,7 @@ def test_runtime_refuses_a_bad_second_stage(tiny_rebox: dict[str, Path], tmp_pat
         Detector(model)
 
 
+@pytest.mark.slow
 def test_the_second_stage_can_be_left_out(tiny: dict[str, Path], tiny_rebox: dict[str, Path], tmp_path: Path,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     """``detector.second_stage = false`` (or ``--no-second-stage``) runs the first stage alone, and then does not
@@ -166,6 +171,7 @@ def test_the_second_stage_can_be_left_out(tiny: dict[str, Path], tiny_rebox: dic
     assert "not with --no-second-stage" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_export_writes_both_stages_at_once(tiny_height: dict[str, Path], tiny_rebox: dict[str, Path],
                                            tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "both" / "m"
@@ -186,6 +192,7 @@ def test_export_writes_both_stages_at_once(tiny_height: dict[str, Path], tiny_re
     assert {p.name: p.read_bytes() for p in out.parent.iterdir()} == before  # nothing written
 
 
+@pytest.mark.slow
 def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str, Path],
                                                                   tiny_height: dict[str, Path]) -> None:
     from daemon.height_map import roi_height_map
@@ -218,6 +225,7 @@ def test_height_channel_models_export_and_run_on_colour_and_depth(tiny: dict[str
     np.testing.assert_allclose(result.detections.scores, expected.scores)
 
 
+@pytest.mark.slow
 def test_height_channel_cards_and_data_are_checked(tiny_height: dict[str, Path], tmp_path: Path) -> None:
     from tools.train.data import load_datasets
 
@@ -229,6 +237,7 @@ def test_height_channel_cards_and_data_are_checked(tiny_height: dict[str, Path],
         load_datasets([tmp_path / "set"], 300, with_height=True)
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) -> None:
     history = json.loads((tiny["run"] / "history.json").read_text())
     assert len(history) == 3
@@ -238,6 +247,7 @@ def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) 
     assert (tiny["run"] / "last.pt").is_file() and tiny["best"].is_file()
 
 
+@pytest.mark.slow
 def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
     model, _ = load_checkpoint(tiny["best"])
     roi = np.random.default_rng(0).integers(0, 255, (300, 300, 3), dtype=np.uint8)
@@ -270,6 +280,7 @@ def _copy_model(src: Path, dst: Path) -> Path:
     return dst / src.name
 
 
+@pytest.mark.slow
 def test_full_range_int8_weights_are_reported_on_a_cpu_without_vnni(tiny: dict[str, Path], tmp_path: Path,
                                                                     monkeypatch: pytest.MonkeyPatch,
                                                                     caplog: pytest.LogCaptureFixture) -> None:
@@ -297,6 +308,7 @@ def _refused_with_card(src: Path, folder: Path, match: str, **edits: object) -> 
         Detector(model)
 
 
+@pytest.mark.slow
 def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="model file missing"):
         Detector(tmp_path / "none.onnx")
@@ -335,6 +347,7 @@ def test_runtime_refuses_bad_models(tiny: dict[str, Path], tmp_path: Path) -> No
                        score_threshold=1.5)
 
 
+@pytest.mark.slow
 def test_export_refuses_thresholds_its_card_could_not_hold(tiny: dict[str, Path], tmp_path: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """A looser-below-the-threshold NMS stricter than the NMS is refused before anything is written."""
@@ -345,6 +358,7 @@ def test_export_refuses_thresholds_its_card_could_not_hold(tiny: dict[str, Path]
     assert not out.parent.exists()
 
 
+@pytest.mark.slow
 def test_the_unsure_nms_comes_from_the_card_and_is_never_stricter_than_the_nms(tiny: dict[str, Path]) -> None:
     card = load_card(card_path(tiny["fp32"]))
     assert card.nms_iou_unsure == 0.4  # export's default
@@ -381,6 +395,7 @@ def test_runtime_never_imports_torch() -> None:
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
+@pytest.mark.slow
 def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "eval.json"
     plots = tmp_path / "plots"

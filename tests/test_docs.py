@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import subprocess
 
 from helpers.env import PROJECT_ROOT, skip_or_fail
 
@@ -25,6 +26,19 @@ def test_readme_quick_start_is_two_make_targets_that_exist() -> None:
     makefile = (PROJECT_ROOT / "Makefile").read_text()
     for target in ("demo", "test"):
         assert re.search(rf"^{target}:", makefile, re.M)
+
+
+def test_make_test_leaves_out_only_the_slow_tests_and_ci_runs_them_all() -> None:
+    """`make test` is the fast loop (``-m "not slow"``); `make test-all`, which .ci/run runs, runs every test."""
+
+    def pytest_command(target: str) -> str:
+        plan = subprocess.run(["make", "-n", target], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=30,
+                              check=True).stdout
+        return next(line for line in plan.splitlines() if "-m pytest" in line)
+
+    assert '-m "not slow"' in pytest_command("test")
+    assert pytest_command("test-all").split("-m pytest", 1)[1].split() == ["-q"]
+    assert re.search(r"^time make test-all$", (PROJECT_ROOT / ".ci" / "run").read_text(), re.M)
 
 
 def test_readme_mentions_only_existing_subcommands() -> None:

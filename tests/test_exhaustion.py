@@ -21,6 +21,7 @@ import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
 from helpers.env import PROJECT_ROOT, skip_or_fail
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
@@ -32,6 +33,8 @@ from tools.reliability.daemon_proc import Daemon, derive_config
 DAEMON_FILES = 1024
 IDLE_CONNECTIONS = 1100
 HTTP_CLIENTS = 200
+
+pytestmark = pytest.mark.slow  # exhaustion, end to end
 
 
 @contextlib.contextmanager

@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
 from helpers.modbus import UNIT, Cycle, Tgt
 from helpers.processes import free_port
 from pymodbus.client import ModbusTcpClient
@@ -16,6 +17,8 @@ from daemon.publish.modbus import ModbusPublisher
 
 CLIENTS, RATE_HZ, SECONDS = 20, 50.0, 30.0
 F = reg.FIELDS
+
+pytestmark = pytest.mark.slow  # load
 
 
 def test_twenty_clients_at_50_hz_for_30_s_see_no_errors_and_no_torn_records() -> None:

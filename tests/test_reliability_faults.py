@@ -9,6 +9,8 @@ from tools.reliability.faults import MATRIX, run_row
 
 DEMO = PROJECT_ROOT / "config" / "demo.toml"
 
+pytestmark = pytest.mark.slow  # each row starts and stops daemon subprocesses
+
 
 @pytest.mark.parametrize("name", list(MATRIX))
 def test_fault_row(name: str) -> None:

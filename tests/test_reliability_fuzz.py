@@ -20,6 +20,7 @@ from tools.reliability.reader_fuzz import (
 )
 
 
+@pytest.mark.slow
 def test_modbus_server_survives_2000_random_frames() -> None:
     report = fuzz_modbus(2000, seed=1)
     assert report.failures == [] and report.frames == 2000 and report.health_checks == 40
@@ -37,6 +38,7 @@ def test_the_judge_rejects_wrong_replies() -> None:
     assert "registers answered" in judge(read, bytes.fromhex("000100000005010302000a"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(PROPERTIES))
 def test_reader_property(name: str) -> None:
     strategy, check = PROPERTIES[name]
@@ -48,6 +50,7 @@ def test_infinite_camera_size_in_recording_json_is_a_recording_error() -> None:
     check_recording_json(replaced(json.loads(ORIGINALS["recording.json"]), ("camera", "width"), 1e999))
 
 
+@pytest.mark.slow
 def test_edge_value_sweep_of_recording_metadata() -> None:
     assert edge_sweep() == []
 

@@ -20,6 +20,7 @@ def soak() -> dict:
                     progress=False)
 
 
+@pytest.mark.slow
 def test_short_soak_has_no_errors_and_stops_cleanly(soak: dict) -> None:
     assert soak["daemon_errors"] == 0, soak["daemon_error_lines"]
     assert soak["final_state"] == "ready" and soak["states_seen"] == ["ready"]
@@ -28,6 +29,7 @@ def test_short_soak_has_no_errors_and_stops_cleanly(soak: dict) -> None:
     assert verdict(soak) == []
 
 
+@pytest.mark.slow
 def test_short_soak_loses_and_duplicates_no_pick(soak: dict) -> None:
     plc = soak["modbus"]
     assert plc["errors"] == 0, plc["first_errors"]
@@ -35,6 +37,7 @@ def test_short_soak_loses_and_duplicates_no_pick(soak: dict) -> None:
     assert plc["epochs_seen"] == 1
 
 
+@pytest.mark.slow
 def test_short_soak_memory_is_bounded(soak: dict) -> None:
     assert soak["memory_mib"]["growth"] < 50.0, soak["memory_mib"]
     assert soak["samples"] >= 15
@@ -47,6 +50,7 @@ def test_ack_accounting_finds_gaps_repeats_and_wraps() -> None:
     assert check_acks([2, 3])["lost"] == 1  # the first target (seq 1) was never acknowledged
 
 
+@pytest.mark.slow
 def test_soak_cli_writes_the_report(tmp_path: Path) -> None:
     out = tmp_path / "soak.json"
     code = main(["soak", "--config", str(PROJECT_ROOT / "config" / "demo.toml"), "--minutes", "0.2",

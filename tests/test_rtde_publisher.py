@@ -123,6 +123,7 @@ def test_a_controller_that_accepts_but_never_answers_is_given_up_on(ur_rtde: Non
         silent.close()
 
 
+@pytest.mark.slow
 def test_100_targets_across_a_controller_and_a_daemon_restart_are_each_picked_once_in_order(
         ur_rtde: None, tmp_path: Path) -> None:
     """The robot program (this test) picks what the daemon publishes; picked parts leave the bin."""

@@ -359,6 +359,7 @@ def test_stop_is_prompt_with_every_worker_busy_and_clients_waiting(source: FakeS
             s.close()
 
 
+@pytest.mark.slow
 def test_page_in_chromium(server: StatusServer, tmp_path: Path, require_tool: Callable[[str], str]) -> None:
     chromium = require_tool("chromium")
     dom = run_chromium(chromium, tmp_path, server.url, "--dump-dom").stdout
@@ -385,6 +386,7 @@ def test_page_in_chromium(server: StatusServer, tmp_path: Path, require_tool: Ca
 
 @pytest.mark.parametrize(("state", "level"), [("none_pickable", "warn"), ("no_markers", "warn"),
                                               ("camera_fault", "fault")])
+@pytest.mark.slow
 def test_the_page_colours_the_state_by_the_daemons_level(server: StatusServer, source: FakeSource, tmp_path: Path,
                                                          require_tool: Callable[[str], str], state: str,
                                                          level: str) -> None:

@@ -27,6 +27,7 @@ def _train(monkeypatch: pytest.MonkeyPatch, data: Path, out: Path, *extra: str) 
     return cli(argv)
 
 
+@pytest.mark.slow
 def test_a_tiny_run_with_every_image_colour_blind_lowers_the_loss_and_its_card_says_so(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     data = tmp_path / "data"
