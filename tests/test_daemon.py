@@ -21,9 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, free_port, sigterm
+from helpers.chromium import run_chromium
+from helpers.env import PROJECT_ROOT
+from helpers.processes import free_port, sigterm
 from pymodbus.client import ModbusTcpClient
-from test_status_http import run_chromium
 
 from daemon.calibration import Calibration, MarkerBaseline, RobotTransform, save_calibration
 from daemon.camera.replay import ReplayCamera, ReplayFaults
@@ -139,6 +140,7 @@ def test_mbpoll_sees_the_target_sequence_number(daemon_run: dict, require_tool: 
     assert int(line.split(":")[1].split()[0]) == daemon_run["registers"]["target_seq"] != 0
 
 
+@pytest.mark.slow
 def test_status_page_of_the_running_daemon_in_chromium(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
     require_tool("chromium")
     dom = daemon_run["page"]["dom"]

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import pytest
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 from tools.reliability.faults import MATRIX, run_row
 
 DEMO = PROJECT_ROOT / "config" / "demo.toml"
+
+pytestmark = pytest.mark.slow  # each row starts and stops daemon subprocesses
 
 
 @pytest.mark.parametrize("name", list(MATRIX))
