@@ -28,9 +28,9 @@ def _printer(cycle: object) -> None:
     from daemon.service import Cycle
 
     assert isinstance(cycle, Cycle)
-    picks = "; ".join(f"#{t.rank + 1} ({t.position_mm[0]:.1f}, {t.position_mm[1]:.1f}, {t.position_mm[2]:.1f}) mm "
+    picks = "; ".join(f"#{n + 1} ({t.position_mm[0]:.1f}, {t.position_mm[1]:.1f}, {t.position_mm[2]:.1f}) mm "
                       f"yaw {t.yaw_deg:.1f}° score {t.score:.2f}" + (" LOW-CONFIDENCE" if t.low_confidence else "")
-                      for t in cycle.targets)
+                      for n, t in enumerate(cycle.targets))  # in rank order
     print(f"cycle {cycle.number} {cycle.state.name} {cycle.timings_ms.get('total', 0.0):.1f} ms: {picks or '-'}",
           flush=True)
 
