@@ -9,7 +9,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from conftest import PROJECT_ROOT
+from helpers.env import PROJECT_ROOT
 
 NOT_RUNTIME = ("tools", "torch", "onnx", "matplotlib")
 """Top-level packages the runtime must not load: the CLI package and the train extra (onnxruntime is not onnx)."""
