@@ -57,7 +57,7 @@ families: $(STAMP)
 # RESULTS_FRAMES=N makes smaller sets for a quick look (the table's frames column says how many).
 .PHONY: results
 REAL ?= ../shared/real/paper_scene_1
-RESULTS_FRAMES ?= 200
+RESULTS_FRAMES ?= 500
 RESULTS := $(DATA)/results
 FP32 := models/binpick-pens.onnx
 HAVE_REAL = $(wildcard $(REAL)/recording.json)
