@@ -116,7 +116,8 @@ def test_the_families_a_training_set_held_are_read_from_its_frames(tmp_path: Pat
     both = training_families([wide, paper])
     assert "glossy_blue" in both["bin"] and both["pens"] == held["pens"]  # the paper pen is no family's
     assert frame_families({"preset": "paper", "families": {"bin": "black_esd"}})["bin"] == ["black_esd"]
-    assert training_families([tmp_path / "none"]) == {} and frame_families({"preset": "lab"}) == {}
+    assert frame_families({"preset": "lab"}) == {}
+    assert training_families([wide, tmp_path / "moved away"]) is None  # unknown, not "trained on no family"
 
 
 def test_family_frames_are_deterministic_and_worker_independent(tmp_path: Path) -> None:

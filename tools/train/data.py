@@ -97,9 +97,13 @@ def load_rbox_images(path: Path, size: int, class_names: list[str]) -> list[RoiS
     return out
 
 
-def training_families(paths: Sequence[Path | str]) -> dict[str, list[str]]:
+def training_families(paths: Sequence[Path | str]) -> dict[str, list[str]] | None:
     """Per axis, every generator family the frames of these recordings show (:func:`frame_families`), sorted;
-    real recordings and ``.rbox`` sets add none. What a model never saw here is held out for it."""
+    real recordings and ``.rbox`` sets add none. What a model never saw here is held out for it.
+
+    ``None`` when a path is not here (a model exported away from its data): unknown, not "no family"."""
+    if not all(Path(p).exists() for p in paths):
+        return None
     seen: dict[str, set[str]] = {}
     for p in paths:
         for meta in sorted(Path(p).glob("frames/*.json")):

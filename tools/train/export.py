@@ -109,6 +109,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
     """Write the card of an exported ONNX file (sha256 of the file as written)."""
     cfg = meta["config"]
     channels = int(meta["in_channels"])
+    families = training_families(cfg["data"])
     card = ModelCard(
         name=name, file=path.name, sha256=sha256_file(path), precision=precision,  # type: ignore[arg-type]
         backbone=meta["backbone"], priors=PriorConfig(**meta["priors"]), classes=list(meta["classes"]),
@@ -119,7 +120,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
         training={"command": cfg.get("command", ""), "data": cfg["data"], "val": cfg.get("val", []),
                   "epochs": int(meta["epoch"]), "seed": cfg["seed"], "batch_size": cfg["batch_size"],
                   "lr": cfg["lr"], "colour_dropout": cfg.get("colour_dropout", 0.0),
-                  "families": training_families(cfg["data"]),
+                  **({"families": families} if families is not None else {}),
                   "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
                   "history_last": meta["history"][-1] if meta["history"] else {}},
         rebox=rebox,
