@@ -408,7 +408,8 @@ def test_eval_command_writes_the_formats_report_and_plots(tiny: dict[str, Path],
     card = load_card(card_path(tiny["int8"]))
     assert report["score_threshold"] == 0.2 and report["nms_iou"] == card.nms_iou
     assert report["nms_iou_unsure"] == card.nms_iou_unsure
-    assert sorted(report["ap11"]) == [f"0.{i}" for i in range(1, 10)]
+    assert sorted(report["ap11"]) == sorted(report["ap_all_point"]) == [f"0.{i}" for i in range(1, 10)]
+    assert all(0.0 <= v <= 1.0 for v in report["ap_all_point"].values())
     assert (plots / "pr_curves.png").is_file() and len(list(plots.glob("detections_*.png"))) == 2
     # where to look first: the objects never found, each of their frames drawn (the worst matches: shipped model)
     missed = report["never_found_objects"]

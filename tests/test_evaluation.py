@@ -16,7 +16,15 @@ from shapely.geometry import Polygon
 
 import tools.evaluation.report as report_mod
 from daemon.geometry.rbox import rbox_to_corners
-from tools.evaluation.ap import EvalFrame, ariou180, average_precision, match_frame, polygon_iou, voc_ap11
+from tools.evaluation.ap import (
+    EvalFrame,
+    ariou180,
+    average_precision,
+    match_frame,
+    polygon_iou,
+    voc_ap11,
+    voc_ap_all_point,
+)
 from tools.evaluation.pose_errors import orientation_error_deg, pose_block
 from tools.evaluation.report import build_report, evaluate, hard_cases, plot_pr_curves, pr_curves, write_report
 
@@ -87,6 +95,30 @@ def test_voc_ap11_levels_are_exact() -> None:
     """A recall of exactly 0.3 (3/10) reaches the 0.3 level (np.arange(0, 1.1, 0.1) gives 0.30000000000000004)."""
     assert voc_ap11(np.array([0.3]), np.array([1.0])) == pytest.approx(4 / 11)
     assert voc_ap11(np.array([]), np.array([])) == 0.0
+
+
+def _devkit_all_point_ap(recall: list[float], precision: list[float]) -> float:
+    """The VOC 2010+ devkit's ``voc_ap`` (use_07_metric=False), loop for loop, as the reference."""
+    mrec, mpre = [0.0, *recall, 1.0], [0.0, *precision, 0.0]
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    return sum((mrec[i] - mrec[i - 1]) * mpre[i] for i in range(1, len(mrec)) if mrec[i] != mrec[i - 1])
+
+
+def test_all_point_ap_matches_the_devkit_and_charges_a_never_found_part_only_its_recall() -> None:
+    """The hand-worked example above: envelope 1.0 to recall 0.25, 2/3 to 0.5, 0.6 to 0.75 → 0.25 · (1 + 2/3 +
+    0.6) = 0.5667. And 1900 parts found at precision 1 but one: 11-point AP 10/11, all-point 1899/1900."""
+    recall, precision = [0.25, 0.25, 0.5, 0.5, 0.75], [1.0, 0.5, 2 / 3, 0.5, 0.6]
+    assert voc_ap_all_point(np.array(recall), np.array(precision)) == pytest.approx(0.25 * (1 + 2 / 3 + 0.6))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        hits = rng.random(40) < 0.7
+        r = list(np.cumsum(hits) / 35.0)
+        p = list(np.cumsum(hits) / np.arange(1, 41))
+        assert voc_ap_all_point(np.array(r), np.array(p)) == pytest.approx(_devkit_all_point_ap(r, p))
+    r = np.arange(1, 1900) / 1900
+    assert voc_ap11(r, np.ones_like(r)) == pytest.approx(10 / 11)
+    assert voc_ap_all_point(r, np.ones_like(r)) == pytest.approx(1899 / 1900)
 
 
 def test_perfect_detections_give_ap_1() -> None:

@@ -29,7 +29,7 @@ from daemon.picking import PickRules, candidates, select_picks
 from daemon.recording import Recording, RecordingError
 from daemon.stage_timer import StageTimes
 from tools import pipeline_args
-from tools.evaluation.ap import EvalFrame, ariou180, match_frame
+from tools.evaluation.ap import EvalFrame, all_point_ap, ariou180, match_frame
 from tools.evaluation.picks import FramePicks, frame_picks, picks_block
 from tools.evaluation.report import (
     HardCase,
@@ -230,6 +230,7 @@ def main(args: argparse.Namespace) -> int:
     report["nms_iou"] = detector.nms_iou
     report["nms_iou_unsure"] = detector.nms_iou_unsure
     report["never_found"] = {f"{t:.1f}": n for t, n in evaluation.never_found.items()}
+    report["ap_all_point"] = {f"{t:.1f}": all_point_ap(r) for t, r in evaluation.ap11.items()}
     missed, worst = hard_cases(frames, evaluation, args.worst)
     report["never_found_objects"] = [{"frame": names[c.frame], "object": c.object} for c in missed]
     if is_recording:

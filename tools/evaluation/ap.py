@@ -204,6 +204,15 @@ def voc_ap11(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(np.max(np.where(reached, p[None, :], 0.0), axis=1, initial=0.0).mean())
 
 
+def voc_ap_all_point(recall: np.ndarray, precision: np.ndarray) -> float:
+    """PASCAL VOC 2010+ all-point AP: the area under the precision envelope (at each recall, the highest precision
+    at that recall or beyond). Unlike :func:`voc_ap11`, a part never found costs only its share of recall."""
+    r = np.concatenate([[0.0], np.asarray(recall, dtype=np.float64)])
+    p = np.concatenate([[0.0], np.asarray(precision, dtype=np.float64)])
+    envelope = np.maximum.accumulate(p[::-1])[::-1]
+    return float(np.sum(np.diff(r) * envelope[1:]))
+
+
 def average_precision(frames: Sequence[EvalFrame], threshold: float, overlap: OverlapFn = ariou180) -> APResult:
     """VOC 11-point AP over all frames at one overlap threshold, averaged over classes (module docstring)."""
     matches = [match_by_class(f, threshold, overlap) for f in frames]
@@ -220,3 +229,10 @@ def average_precision(frames: Sequence[EvalFrame], threshold: float, overlap: Ov
         per_class[int(c)] = ClassAP(voc_ap11(curve.recall, curve.precision), int(npos), curve)
     ap = float(np.mean([r.ap for r in per_class.values()])) if per_class else 0.0
     return APResult(ap, per_class, matches)
+
+
+def all_point_ap(result: APResult) -> float:
+    """The all-point AP (:func:`voc_ap_all_point`) of the curves behind an :class:`APResult`, averaged over its
+    classes as its 11-point AP is."""
+    per_class = [voc_ap_all_point(c.curve.recall, c.curve.precision) for c in result.per_class.values()]
+    return float(np.mean(per_class)) if per_class else 0.0
