@@ -44,6 +44,7 @@ def test_the_table_holds_the_figures_of_the_reports(reports: tuple[Path, Path], 
     assert _rows(text, "tiny set") == [[
         "tiny set", str(e["frames"]), str(e["objects"] - e["difficult"]),
         " / ".join(f"{e['ap11'][t]:.3f}" for t in ("0.1", "0.5", "0.7", "0.9")),
+        " / ".join(f"{e['ap_all_point'][t]:.3f}" for t in ("0.5", "0.7")), str(e["never_found"]["0.5"]),
         f"{pose['position_error_mm']['mean']:.2f} / {pose['position_error_mm']['median']:.2f} / "
         f"{pose['position_error_mm']['max']:.1f}",
         f"{pose['axis_abs_error_mm']['h']:.2f}", f"{pose['orientation_error_deg']['mean']:.2f}",
