@@ -21,13 +21,13 @@ from tools.cli import command_line
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 """The README lines between which ``--readme`` writes the accuracy table."""
 
-PAPER_ROW = ("| paper (Jamzuri et al. 2023, published) | – | – | 0.740 / 0.586 / 0.571 / – | – | – | 13.36 / – / 158.86 | "
-             "10.80 | 0.75 | – | – |")
+PAPER_ROW = ("| paper (Jamzuri et al. 2023, published) | – | – | 0.740 / 0.586 / 0.571 / – | – | – | "
+             "13.36 / – / 158.86 | 10.80 | 0.75 | – | – |")
 """The reference paper's Tables 2–3: AP at ArIoU 0.1 / 0.5 / 0.7; mean and max position, height, orientation error."""
 
-ACCURACY_HEADER = ("| set | frames | pens | AP11 @ ArIoU 0.1 / 0.5 / 0.7 / 0.9 | all-point AP @ 0.5 / 0.7 | never found @ 0.5 | "
-                   "position mean / median / max (mm) | height mean (mm) | yaw mean (°) | 90° swaps | "
-                   "first pick, max from a pen (mm) |\n"
+ACCURACY_HEADER = ("| set | frames | pens | AP11 @ ArIoU 0.1 / 0.5 / 0.7 / 0.9 | all-point AP @ 0.5 / 0.7 | "
+                   "never found @ 0.5 | position mean / median / max (mm) | height mean (mm) | yaw mean (°) | "
+                   "90° swaps | first pick, max from a pen (mm) |\n"
                    "|---|---|---|---|---|---|---|---|---|---|---|\n")
 
 
