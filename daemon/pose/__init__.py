@@ -31,7 +31,7 @@ class Pose:
     """True when the depth over the object was missing and h comes from the floor plane + part height."""
     tilt_deg: float = 0.0
     """How steeply the part's axis rises along the yaw's direction (cos yaw, sin yaw); 0 where not measured."""
-    tilt_low_confidence: bool = False
-    """True when the depth cannot say how the part leans: ``tilt_deg`` is then 0, not a guess."""
     length_mm: float = 0.0
     """The part's length between its two ends seen in the depth; 0 where they were not both seen."""
+    tilt_low_confidence: bool = False
+    """True when the depth cannot say how the part leans: ``tilt_deg`` is then 0, not a guess."""
