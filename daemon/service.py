@@ -63,10 +63,15 @@ class Target:
     rbox_roi: tuple[float, ...]
     reason: Reason | None = None
     """Why the object is not pickable; None for a pick target."""
+    tilt_deg: float = 0.0
+    """How steeply the part's axis rises along the yaw's direction (:attr:`daemon.pose.Pose.tilt_deg`)."""
+    tilt_low_confidence: bool = False
+    """True when the depth could not say how the part leans (``tilt_deg`` is then 0)."""
 
     def to_json(self) -> dict[str, Any]:
         return {"rank": self.rank, "class_id": self.class_id, "class": self.class_name,
                 "position_mm": [round(v, 2) for v in self.position_mm], "yaw_deg": round(self.yaw_deg, 2),
+                "tilt_deg": round(self.tilt_deg, 2), "tilt_low_confidence": self.tilt_low_confidence,
                 "score": round(self.score, 4), "low_confidence": self.low_confidence,
                 "rbox_roi": [round(v, 2) for v in self.rbox_roi], "pickable": self.reason is None,
                 "reason": None if self.reason is None else self.reason.label,
@@ -324,9 +329,10 @@ class Service:
         names = self.detector.card.classes
 
         def describe(k: int, rank: int | None, reason: Reason | None) -> Target:
-            return Target(rank, int(det.class_ids[k]), names[int(det.class_ids[k]) - 1],
-                          result.poses[k].position_mm, result.poses[k].yaw_deg, float(det.scores[k]),
-                          result.poses[k].low_confidence, tuple(float(v) for v in det.boxes[k]), reason)
+            pose = result.poses[k]
+            return Target(rank, int(det.class_ids[k]), names[int(det.class_ids[k]) - 1], pose.position_mm,
+                          pose.yaw_deg, float(det.scores[k]), pose.low_confidence,
+                          tuple(float(v) for v in det.boxes[k]), reason, pose.tilt_deg, pose.tilt_low_confidence)
 
         targets = [describe(k, rank, None) for rank, k in enumerate(sel.order)]
         rejected = [describe(k, None, reason)

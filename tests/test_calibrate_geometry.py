@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.publish.robot_frame import top_down_rotvec
+from daemon.publish.robot_frame import grasp_rotvec
 from tools.calibrate.geometry import (
     back_project,
     fit_plane_lsq,
@@ -95,10 +95,10 @@ def test_rotation_angle_and_top_down_grasp() -> None:
     assert rotation_angle_deg(cv2.Rodrigues(np.array([0.0, 0.3, 0.4]))[0]) == pytest.approx(np.degrees(0.5))
     assert rotation_angle_deg(np.eye(3)) == 0.0
     for yaw in (0.0, 0.7, -2.0):
-        R = cv2.Rodrigues(top_down_rotvec(yaw))[0]
+        R = cv2.Rodrigues(grasp_rotvec(yaw))[0]
         np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)  # the tool z points down
         np.testing.assert_allclose(R[:, 0], [np.cos(yaw), np.sin(yaw), 0], atol=1e-12)  # tool x along the yaw
-    np.testing.assert_allclose(top_down_rotvec(0.0), [np.pi, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(grasp_rotvec(0.0), [np.pi, 0, 0], atol=1e-12)
 
 
 def test_a_technician_who_says_no_cancels_the_step_and_it_fails(monkeypatch: pytest.MonkeyPatch) -> None:

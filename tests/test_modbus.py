@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 from helpers.env import PROJECT_ROOT
+from helpers.grasp import angle_between_deg, expected_tool_axes
 from helpers.modbus import UNIT, Cycle, Tgt
 from helpers.processes import free_port
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
@@ -24,7 +25,7 @@ from daemon.publish import registers as reg
 from daemon.publish.config import ModbusConfig
 from daemon.publish.handshake import Action, Handshake, next_seq
 from daemon.publish.modbus import ModbusPublisher
-from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
+from daemon.publish.robot_frame import base_yaw_rad, grasp_pose, tcp_pose
 from daemon.states import State
 
 F = reg.FIELDS
@@ -220,6 +221,19 @@ def test_tcp_pose_turns_the_tool_about_its_own_axis_with_the_part() -> None:
         a = math.radians(yaw)
         np.testing.assert_allclose(R[:, 0], np.asarray(robot.R) @ [math.cos(a), math.sin(a), 0], atol=1e-12)
         assert math.isclose(base_yaw_rad(robot, yaw), math.atan2(R[1, 0], R[0, 0]), abs_tol=1e-12)
+
+
+def test_the_grasp_follows_a_leaning_part_turned_about_the_tools_y() -> None:
+    """Tool x along the part's axis as it rises, tool y (the fingers' closing direction) level across it, tool z along
+    the part's normal; the tool's turn from the top-down grasp is a rotation about its own y by the tilt."""
+    robot = RobotTransform(R=((0, 1, 0), (1, 0, 0), (0, 0, -1)), t=(0.0, 0.0, 0.0))  # x, y swapped, z up
+    for yaw, tilt in ((0.0, 12.0), (30.0, -8.5), (90.0, 20.0), (145.0, 5.0), (60.0, 0.0)):
+        pose = grasp_pose(robot, (10.0, 20.0, 5.0), yaw, tilt)
+        np.testing.assert_allclose(pose[:3], [0.020, 0.010, 0.005])
+        assert angle_between_deg(pose[3:], expected_tool_axes(np.asarray(robot.R), yaw, tilt)) < 1e-6
+        top_down = cv2.Rodrigues(tcp_pose(robot, (10.0, 20.0, 5.0), yaw)[3:])[0]
+        turn = cv2.Rodrigues(top_down.T @ cv2.Rodrigues(pose[3:])[0])[0].ravel()  # in the tool's own frame
+        np.testing.assert_allclose(turn, [0.0, math.radians(tilt), 0.0], atol=1e-9)
 
 
 def test_reconnect_leaves_state_unchanged(publisher) -> None:

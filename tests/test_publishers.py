@@ -38,7 +38,8 @@ SEQ, STATE, ACK = f"input_int_register_{SEQ_REGISTER}", f"input_int_register_{ST
 
 
 def target(x: float, y: float) -> SimpleNamespace:
-    return SimpleNamespace(rank=0, class_id=1, position_mm=(x, y, 20.0), yaw_deg=0.0, score=0.9, low_confidence=False)
+    return SimpleNamespace(rank=0, class_id=1, position_mm=(x, y, 20.0), yaw_deg=0.0, score=0.9, low_confidence=False,
+                           tilt_deg=0.0, tilt_low_confidence=False)
 
 
 # --- pure parts ----------------------------------------------------------------------------------------------
@@ -246,7 +247,8 @@ def test_with_modbus_and_rtde_on_no_part_goes_to_both(ur_rtde: None, tmp_path: P
     def bin_now(n: int) -> SimpleNamespace:
         with lock:
             left = [p for p in parts if p not in picked]
-        targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=0.0, score=0.9, low_confidence=False)
+        targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=0.0, score=0.9, low_confidence=False,
+                                   tilt_deg=0.0, tilt_low_confidence=False)
                    for k, p in enumerate(left)]
         return SimpleNamespace(state=State.READY, message="", targets=targets, number=n, captured_at=time.monotonic())
 

@@ -20,7 +20,8 @@ IDENTITY = RobotTransform(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), (
 
 
 def cycle(n: int, *positions: tuple[float, float, float]) -> SimpleNamespace:
-    targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=30.0, score=0.9, low_confidence=False)
+    targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=30.0, score=0.9, low_confidence=False,
+                               tilt_deg=0.0, tilt_low_confidence=False)
                for k, p in enumerate(positions)]
     return SimpleNamespace(state=State.READY, message="", targets=targets, number=n)
 

@@ -32,6 +32,10 @@ class TargetLike(Protocol):
     def score(self) -> float: ...
     @property
     def low_confidence(self) -> bool: ...
+    @property
+    def tilt_deg(self) -> float: ...
+    @property
+    def tilt_low_confidence(self) -> bool: ...
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,10 @@ class TargetRecord:
     yaw_deg: float
     score: float
     low_confidence: bool
+    tilt_deg: float = 0.0
+    """How steeply the part's axis rises along the yaw's direction (:attr:`daemon.pose.Pose.tilt_deg`)."""
+    tilt_low_confidence: bool = False
+    """True when the depth could not say how the part leans (``tilt_deg`` is then 0)."""
 
     @property
     def position_mm(self) -> tuple[float, float, float]:
@@ -144,7 +152,8 @@ class Handshake:
         self.seq = next_seq(self.seq)
         self.current = TargetRecord(self.seq, cycle_number, int(t.rank), int(t.class_id), float(t.position_mm[0]),
                                     float(t.position_mm[1]), float(t.position_mm[2]), float(t.yaw_deg),
-                                    float(t.score), bool(t.low_confidence))
+                                    float(t.score), bool(t.low_confidence), float(t.tilt_deg),
+                                    bool(t.tilt_low_confidence))
         self.acked, self.want_next = False, False
         self.remaining = len(fresh) - 1
         self.detail = DETAIL_WAIT_ACK

@@ -20,6 +20,8 @@ class Tgt:
     yaw_deg: float = 12.34
     score: float = 0.9
     low_confidence: bool = False
+    tilt_deg: float = 0.0
+    tilt_low_confidence: bool = False
 
 
 @dataclass
