@@ -90,8 +90,17 @@ def test_v1_addresses_are_unchanged_and_the_reason_registers_follow_them() -> No
           "robot_rx": 34, "robot_ry": 36, "robot_rz": 38, "command_code": 40, "command_counter": 41, "ack_seq": 42,
           "command_done": 43, "command_result": 44}
     assert {f.name: f.address for f in reg.MAP_V1} == v1 and reg.MAP[:len(v1)] == reg.MAP_V1
-    assert [(f.name, f.address, f.type) for f in reg.APPENDED] == [("not_pickable", 45, "uint16"),
-                                                                    ("not_pickable_reason", 46, "uint16")]
+    assert [(f.name, f.address, f.type, f.since) for f in reg.APPENDED] == [
+        ("not_pickable", 45, "uint16", 1), ("not_pickable_reason", 46, "uint16", 1), ("target_tilt", 47, "int16", 2),
+        ("target_tilt_low_confidence", 48, "uint16", 2), ("robot_grasp_rx", 49, "int32", 2),
+        ("robot_grasp_ry", 51, "int32", 2), ("robot_grasp_rz", 53, "int32", 2)]
+
+
+def test_protocol_version_is_the_newest_map_and_each_version_only_appends() -> None:
+    assert reg.PROTOCOL_VERSION == max(f.since for f in reg.MAP) == 2
+    for older, newer in zip(reg.MAP, reg.MAP[1:], strict=False):
+        assert older.since <= newer.since, newer.name  # a version's registers all come after the previous map's
+    assert "| 2 | adds 47–54 |" in reg.render_markdown()
 
 
 @pytest.mark.parametrize("order", ["big", "little"])
@@ -188,6 +197,69 @@ def test_the_plc_reads_how_many_objects_are_not_pickable_and_why(publisher, clie
     pub.publish(SimpleNamespace(state=State.CAMERA_FAULT, message="camera lost", targets=[], number=4))
     m = read_map(client)
     assert (m["state"], m["not_pickable"], m["not_pickable_reason"]) == (State.CAMERA_FAULT, 0, 0)
+
+
+LEANING = Tgt((210.5, -40.25, 35.5), class_id=1, yaw_deg=30.0, score=0.912, tilt_deg=-14.37)
+"""A pen leaning 14.37° down toward its yaw direction (its far end on the table, the near one on another pen)."""
+TILTED_ROBOT = RobotTransform(R=((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0)), t=(400.0, 120.0, -15.0))
+"""Board → base: x and y swapped and negated, z up (a proper rotation), the board 15 mm below the base."""
+
+
+def v1_registers(target: Tgt, robot: RobotTransform, read: list[int]) -> list[int]:
+    """Addresses 0–44 as the v1 map lays them out (its own table, not registers.py) for one offered ``target``;
+    heartbeat, epoch and target age are taken from ``read`` (they change on their own); protocol_version is 2."""
+    R, t = np.asarray(robot.R, float), np.asarray(robot.t, float)
+    x, y, h = target.position_mm
+    base = R @ [x, y, -h] + t
+    a = math.radians(target.yaw_deg)
+    d = R @ [math.cos(a), math.sin(a), 0.0]
+    yaw_b = math.atan2(d[1], d[0])
+    top_down = np.array([[math.cos(yaw_b), math.sin(yaw_b), 0], [math.sin(yaw_b), -math.cos(yaw_b), 0], [0, 0, -1]])
+    rotvec = cv2.Rodrigues(top_down)[0].ravel()  # rpy2rotvec([π, 0, yaw]), the v1 grasp
+
+    def i32(v: float) -> list[int]:
+        raw = round(v) & 0xFFFFFFFF
+        return [raw >> 16, raw & 0xFFFF]
+
+    out = [2, read[1], *read[2:4], int(State.READY), 1, *i32(1), 1, 1, 0, 1, 1, 1, *read[14:16],
+           target.class_id, 0, *i32(x * 10), *i32(y * 10), *i32(h * 10), *i32(target.yaw_deg * 100),
+           round(target.score * 1000), int(target.low_confidence), *i32(base[0] * 10), *i32(base[1] * 10),
+           *i32(base[2] * 10), *(w for v in rotvec for w in i32(v * 10000)), 0, 0, 0, 0, 0]
+    assert len(out) == 45
+    return out
+
+
+def test_a_v1_read_of_addresses_0_to_44_is_unchanged_for_a_leaning_part(publisher, client) -> None:
+    """A PLC program written for the v1 map reads 0–44: the same values as v1 gave (the top-down grasp in
+    robot_rx … robot_rz), whatever the tilt; only protocol_version says the map has grown."""
+    pub, _ = publisher
+    pub.set_robot(TILTED_ROBOT)
+    pub.publish(Cycle(1, [LEANING]))
+    r = client.read_holding_registers(0, count=45, device_id=UNIT)
+    assert not r.isError(), r
+    assert r.registers == v1_registers(LEANING, TILTED_ROBOT, r.registers)
+
+
+def test_a_plc_reads_the_tilt_and_the_grasp_along_a_leaning_part(publisher, client) -> None:
+    pub, _ = publisher
+    pub.set_robot(TILTED_ROBOT)
+    pub.publish(Cycle(1, [LEANING]))
+    m = read_map(client)
+    assert (m["target_seq"], m["target_tilt"], m["target_tilt_low_confidence"]) == (1, -14.37, 0)
+    grasp = [m["robot_grasp_rx"], m["robot_grasp_ry"], m["robot_grasp_rz"]]
+    axes = expected_tool_axes(np.asarray(TILTED_ROBOT.R), LEANING.yaw_deg, LEANING.tilt_deg)
+    assert angle_between_deg(grasp, axes) < 0.02  # 0.0001 rad steps
+    assert angle_between_deg([m["robot_rx"], m["robot_ry"], m["robot_rz"]], axes) > 14  # v1: the top-down grasp
+    assert not client.write_register(F["ack_seq"].address, 1, device_id=UNIT).isError()
+    command(client, 2, 1)  # next: a part whose tilt the depth could not measure
+    pub.publish(Cycle(2, [Tgt((20.0, 30.0, 12.0), yaw_deg=30.0, tilt_low_confidence=True)]))
+    m = read_map(client)
+    assert (m["target_seq"], m["target_tilt"], m["target_tilt_low_confidence"]) == (2, 0, 1)
+    flat = [m["robot_grasp_rx"], m["robot_grasp_ry"], m["robot_grasp_rz"]]
+    assert angle_between_deg(flat, expected_tool_axes(np.asarray(TILTED_ROBOT.R), 30.0, 0.0)) < 0.02
+    pub.set_robot(None)
+    m = read_map(client)
+    assert m["robot_frame"] == m["robot_grasp_rx"] == m["robot_grasp_ry"] == m["robot_grasp_rz"] == 0
 
 
 def test_robot_frame_registers_carry_the_ur_pose_when_calibrated() -> None:
@@ -287,7 +359,8 @@ def test_record_is_consistent_under_concurrent_publishing(publisher, client) -> 
 
     def produce() -> None:
         for i in range(500):
-            record = pub.publish(Cycle(i + 1, [Tgt((i * 20.5, -i * 30.0, i * 0.5), class_id=i % 50, yaw_deg=i * 0.25)]))
+            record = pub.publish(Cycle(i + 1, [Tgt((i * 20.5, -i * 30.0, i * 0.5), class_id=i % 50, yaw_deg=i * 0.25,
+                                                   tilt_deg=(i % 41) * 0.5 - 10, tilt_low_confidence=i % 2 == 1)]))
             assert record is not None
             time.sleep(0.0005)  # interleave with the reader instead of finishing before it starts
             pub.store.write(UNIT, F["ack_seq"].address, [record.seq])
@@ -303,11 +376,12 @@ def test_record_is_consistent_under_concurrent_publishing(publisher, client) -> 
                                               device_id=UNIT)
             m = reg.decode_block(r.registers, first=reg.RECORD_FIRST)
             if m["target_seq"] == 0:
-                assert m["target_x"] == m["target_y"] == m["target_class"] == 0
+                assert m["target_x"] == m["target_y"] == m["target_class"] == m["target_tilt"] == 0
                 continue
             i = int(m["target_seq"]) - 1
             assert (m["target_x"], m["target_y"], m["target_h"]) == pytest.approx((i * 20.5, -i * 30.0, i * 0.5))
             assert (m["target_class"], m["target_yaw"]) == (i % 50, pytest.approx(i * 0.25))
+            assert (m["target_tilt"], m["target_tilt_low_confidence"]) == (pytest.approx((i % 41) * 0.5 - 10), i % 2)
             seen.add(i)
     finally:
         thread.join(30)
@@ -354,6 +428,27 @@ def test_mbpoll_reads_protocol_version(publisher, require_tool: Callable[[str], 
     assert out.returncode == 0, out.stdout + out.stderr
     line = next(ln for ln in out.stdout.splitlines() if ln.strip().startswith("[1]:"))
     assert int(line.split(":")[1].split()[0]) == reg.PROTOCOL_VERSION
+
+
+def test_mbpoll_reads_the_tilt_and_the_grasp_of_a_leaning_part(publisher, require_tool: Callable[[str], str]) -> None:
+    mbpoll = require_tool("mbpoll")
+    pub, _ = publisher
+    pub.set_robot(TILTED_ROBOT)
+    pub.publish(Cycle(1, [LEANING]))
+
+    def poll(first: int, count: int, kind: str) -> list[int]:
+        """``count`` values from the 0-based ``first`` address (mbpoll counts registers from 1)."""
+        out = subprocess.run([mbpoll, "-m", "tcp", "-a", str(UNIT), "-r", str(first + 1), "-c", str(count), "-t",
+                              kind, "-B", "-1", "-o", "2", "-p", str(pub.port), "127.0.0.1"],
+                             capture_output=True, text=True, timeout=20)
+        assert out.returncode == 0, out.stdout + out.stderr
+        return [int(ln.split(":")[1].split()[0]) for ln in out.stdout.splitlines() if ln.strip().startswith("[")]
+
+    tilt, unsure = poll(F["target_tilt"].address, 2, "4")  # mbpoll shows 16-bit registers unsigned
+    assert (tilt - 0x10000 if tilt >= 0x8000 else tilt, unsure) == (-1437, 0)
+    grasp = np.array(poll(F["robot_grasp_rx"].address, 3, "4:int")) / 10000
+    axes = expected_tool_axes(np.asarray(TILTED_ROBOT.R), LEANING.yaw_deg, LEANING.tilt_deg)
+    assert angle_between_deg(grasp, axes) < 0.02
 
 
 def test_rtu_over_a_pseudo_terminal_pair(tmp_path: Path, require_tool: Callable[[str], str]) -> None:

@@ -26,7 +26,7 @@ from daemon.publish.config import ModbusConfig, allows
 from daemon.publish.connections import ConnectionTable
 from daemon.publish.handshake import Action, Handshake, TargetRecord
 from daemon.publish.publisher import CycleLike, NoCycle
-from daemon.publish.robot_frame import tcp_pose
+from daemon.publish.robot_frame import grasp_pose, tcp_pose
 from daemon.states import State
 
 log = logging.getLogger(__name__)
@@ -40,18 +40,22 @@ _ADDR = {name: f.address for name, f in reg.FIELDS.items()}
 
 def record_values(record: TargetRecord | None, status: int, robot: RobotTransform | None = None
                   ) -> dict[str, float]:
-    """Map fields of the target record (all zero when there is no target), in the robot frame when calibrated."""
+    """Map fields of the target record (all zero when there is no target), in the robot frame when calibrated: the
+    top-down grasp in robot_rx … robot_rz, the grasp along the leaning part in robot_grasp_rx … robot_grasp_rz."""
     values: dict[str, float] = {"robot_frame": int(robot is not None)}
     if record is None:
         return {**values, "target_seq": 0, "target_status": 0}
     values.update({"target_seq": record.seq, "target_status": status, "target_class": record.class_id,
                    "target_rank": record.rank, "target_x": record.x_mm, "target_y": record.y_mm,
                    "target_h": record.h_mm, "target_yaw": record.yaw_deg, "target_score": record.score,
-                   "target_low_confidence": int(record.low_confidence)})
+                   "target_low_confidence": int(record.low_confidence), "target_tilt": record.tilt_deg,
+                   "target_tilt_low_confidence": int(record.tilt_low_confidence)})
     if robot is not None:
-        pose = tcp_pose(robot, (record.x_mm, record.y_mm, record.h_mm), record.yaw_deg)
+        pose = tcp_pose(robot, record.position_mm, record.yaw_deg)
         values.update(zip(("robot_x", "robot_y", "robot_z"), pose[:3] * 1000.0, strict=True))
         values.update(zip(("robot_rx", "robot_ry", "robot_rz"), pose[3:], strict=True))
+        grasp = grasp_pose(robot, record.position_mm, record.yaw_deg, record.tilt_deg)
+        values.update(zip(("robot_grasp_rx", "robot_grasp_ry", "robot_grasp_rz"), grasp[3:], strict=True))
     return values
 
 
@@ -224,7 +228,7 @@ class _TcpServer(ModbusTcpServer):
 
 
 class ModbusPublisher:
-    """Serves register map v1; ``publish`` is called by the pipeline, ``on_command`` gets the PLC's actions."""
+    """Serves the register map; ``publish`` is called by the pipeline, ``on_command`` gets the PLC's actions."""
 
     name = "modbus"
     faults = 0

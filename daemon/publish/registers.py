@@ -1,5 +1,5 @@
-"""Modbus register map v1, defined once: the table (v1 and the registers appended to it), pure encoding helpers
-and the generated docs."""
+"""The Modbus register map, defined once: the table (the v1 map and the registers appended to it, each with the map
+version that added it), pure encoding helpers and the generated docs."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from daemon.publish.connections import IN_USE_S
 from daemon.reasons import MEANINGS, NO_REASON
 from daemon.states import State
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+"""The map version served in ``protocol_version``: the highest :attr:`Field.since` in the table."""
 SAME_OBJECT_MM = 15.0
 """A target this close (x, y) to an acknowledged one is the same object."""
 MEMORY_CYCLES = 20
@@ -32,6 +33,8 @@ class Field:
     description: str
     scale: int = 1
     unit: str = ""
+    since: int = 1
+    """The map version (``protocol_version``) that added the field."""
 
     @property
     def count(self) -> int:
@@ -86,13 +89,25 @@ APPENDED: tuple[Field, ...] = (
           "(seen = pickable + not_pickable)."),
     Field("not_pickable_reason", 46, "uint16", "r", "The most common reason among them (reason codes below; "
           "ties: the lowest code; 0 = none)."),
+    Field("target_tilt", 47, "int16", "r", "Target tilt: how steeply the part's axis rises along the direction of "
+          "target_yaw (negative: it falls); 0 when target_tilt_low_confidence = 1.", scale=100, unit="0.01°", since=2),
+    Field("target_tilt_low_confidence", 48, "uint16", "r", "1 when the depth cannot say how the part leans: "
+          "target_tilt is 0 (the part is taken as lying flat).", since=2),
+    Field("robot_grasp_rx", 49, "int32", "r", "UR rotation vector x of the grasp along the part: the top-down grasp "
+          "turned by the tilt about tool y (tool x along the leaning part, fingers across it; 0 without robot "
+          "calibration).", scale=10000, unit="0.0001 rad", since=2),
+    Field("robot_grasp_ry", 51, "int32", "r", "UR rotation vector y of the grasp along the part.", scale=10000,
+          unit="0.0001 rad", since=2),
+    Field("robot_grasp_rz", 53, "int32", "r", "UR rotation vector z of the grasp along the part.", scale=10000,
+          unit="0.0001 rad", since=2),
 )
 """Registers after the v1 map: every v1 address (0–44) keeps its meaning."""
 MAP: tuple[Field, ...] = MAP_V1 + APPENDED
 FIELDS: dict[str, Field] = {f.name: f for f in MAP}
 MAP_SIZE = max(f.address + f.count for f in MAP)
 RECORD_FIRST = FIELDS["target_seq"].address
-RECORD_LAST = FIELDS["robot_rz"].address + 1
+RECORD_LAST = FIELDS["robot_grasp_rz"].address + 1
+"""The target record spans RECORD_FIRST..RECORD_LAST (the v1 record 12–39 and the tilt registers appended to it)."""
 
 COMMANDS: dict[int, tuple[str, str]] = {
     1: ("trigger", "Run a pipeline cycle now (triggered mode)."),
@@ -188,7 +203,7 @@ def writable_addresses() -> frozenset[int]:
 
 
 _INTRO = """\
-# Modbus register map v1
+# Modbus register map (protocol_version {version})
 
 *Generated from `daemon/publish/registers.py` by `render_markdown()`; a test fails if this file differs.*
 
@@ -202,19 +217,28 @@ used (exception 1).
 * **32-bit values** (uint32/int32) span two registers. Default word order is **big-endian, high word
   first** (`word_order = "big"`); `word_order = "little"` puts the low word first. Bytes inside a
   register are always big-endian, as Modbus defines.
-* **Fixed point**: value = register value / scale (x, y, h in 0.1 mm; yaw in 0.01°; score × 1000;
+* **Fixed point**: value = register value / scale (x, y, h in 0.1 mm; yaw and tilt in 0.01°; score × 1000;
   rotation vector in 0.0001 rad).
+* **Tilt**: `target_tilt` is how steeply the part's long axis rises above the table along the direction of
+  `target_yaw` (positive: the end at +½ length along the yaw is the higher one; a part lying flat reads 0).
+  Where the depth cannot say, the tilt reads 0 and `target_tilt_low_confidence = 1`.
 * **Robot frame**: with a robot calibration (`binpick calibrate robot`) loaded, `robot_frame = 1` and
-  `robot_x` … `robot_rz` hold the pick as a UR TCP pose in the robot base (tool z pointing down, tool x
-  along the part): p[x, y, z, rx, ry, rz] after scaling to m and rad. Without one they read 0. Read
-  addresses 11–39 in one request to get the flag with its record.
-* **Consistency**: the target record (addresses {rec0}–{rec1}) is replaced as a whole under one lock;
-  read it with **one** FC3 request and it is never a mix of two targets.
+  `robot_x` … `robot_rz` hold the pick as a UR TCP pose of the top-down grasp in the robot base (tool z
+  pointing down, tool x along the part, the part taken as lying flat): p[x, y, z, rx, ry, rz] after scaling
+  to m and rad. `robot_grasp_rx` … `robot_grasp_rz` are the rotation vector of the grasp along the part:
+  the top-down grasp turned by the tilt about the tool's y axis, so that tool x follows the leaning part,
+  the fingers (closing along tool y) close level across it and tool z is the part's normal. Pick with
+  p[robot_x, robot_y, robot_z, robot_grasp_rx, robot_grasp_ry, robot_grasp_rz] and approach along its
+  tool z. Without a calibration they all read 0. Read addresses 11–{rec1} in one request to get the flag
+  with its record.
+* **Consistency**: the target record (addresses {rec0}–39 and {tilt0}–{rec1}) is replaced as a whole under
+  one lock; read addresses {rec0}–{rec1} with **one** FC3 request and it is never a mix of two targets.
 * **Exceptions**: an address outside 0–{last} (or a read that runs past it) → exception code **2**
   (illegal data address). A write that touches a read-only register is rejected as a whole with
   exception code **2** as well; nothing is written.
 * **Appended registers**: addresses {appended0}–{last} follow the v1 map; addresses 0–{v1last} keep their
-  meaning, so a PLC program written for them needs no change.
+  meaning, so a PLC program written for them needs no change (`protocol_version` says which map is served:
+  check it with `≥` the version the program was written for, never `=`; see [Map versions](#map-versions)).
 * **Counters** (heartbeat, target_seq, command_counter) wrap at 65536; compare them with `!=`, never `<`.
 * **epoch** is random at each daemon start: if it changes, the daemon restarted, the handshake is
   reset and any target you had not acknowledged is gone. A PLC reconnect changes nothing.
@@ -238,7 +262,7 @@ start, so use 1…65535 (skip 0 on wrap). `command_done` echoes the executed cou
 
 ```
 PLC                                         binpick daemon
- |  FC3 read 0..44                              |
+ |  FC3 read 0..{last}                              |
  |<-------------- state=1, target_seq=N, status=1
  |  FC6 write ack_seq (42) = N                  |
  |--------------------------------------------->|  status=2, target kept
@@ -247,7 +271,7 @@ PLC                                         binpick daemon
  |--------------------------------------------->|  command_done=C+1, result=1
  |  FC16 write 40..41 = [2 next, C+2]           |
  |--------------------------------------------->|  command_done=C+2
- |  FC3 read 0..44                              |
+ |  FC3 read 0..{last}                              |
  |<-------------- target_seq=N+1, status=1 (when a pickable object is seen)
 ```
 """
@@ -275,16 +299,32 @@ def _table(rows: Sequence[Sequence[str]], header: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _versions() -> list[tuple[str, str, str]]:
+    """One row per map version: the address range it adds and those registers' names."""
+    rows = []
+    for version in range(1, PROTOCOL_VERSION + 1):
+        added = [f for f in MAP if f.since == version]
+        span = f"{added[0].address}–{added[-1].address + added[-1].count - 1}"
+        names = [f"`{f.name}`" for f in added]
+        rows.append((str(version), span if version == 1 else f"adds {span}",
+                     ", ".join(names) if len(names) <= 6 else f"{names[0]} … {names[-1]}"))
+    return rows
+
+
 def render_markdown() -> str:
     """The text of docs/modbus.md, generated from the map table."""
     rows = [(str(f.address), f"4{f.address + 1:04d}", str(f.count), f"`{f.name}`", f.type,
              "1" if f.scale == 1 else str(f.scale), f.unit or "–", f.access, f.description) for f in MAP]
-    out = [_INTRO.format(rec0=RECORD_FIRST, rec1=RECORD_LAST, last=MAP_SIZE - 1, same=SAME_OBJECT_MM,
-                        memory=MEMORY_CYCLES, appended0=APPENDED[0].address,
-                        v1last=max(f.address + f.count for f in MAP_V1) - 1)]
+    out = [_INTRO.format(version=PROTOCOL_VERSION, rec0=RECORD_FIRST, rec1=RECORD_LAST, last=MAP_SIZE - 1,
+                        same=SAME_OBJECT_MM, memory=MEMORY_CYCLES, appended0=APPENDED[0].address,
+                        tilt0=FIELDS["target_tilt"].address, v1last=max(f.address + f.count for f in MAP_V1) - 1)]
     out.append("\n## Registers\n\n")
     out.append(_table(rows, ("address", "register", "count", "name", "type", "scale", "unit", "access",
                              "description")))
+    out.append("\n## Map versions\n\n")
+    out.append("`protocol_version` is the map served. A version only adds registers after the previous map; every "
+               "address it had keeps its meaning.\n\n")
+    out.append(_table(_versions(), ("version", "addresses", "registers")))
     out.append("\n## State codes (`state`)\n\n")
     out.append(_table([(str(int(s)), s.name.lower(), STATE_MEANINGS[s]) for s in State],
                       ("code", "state", "meaning")))
