@@ -57,6 +57,9 @@ def test_urscript_example_uses_the_registers_the_daemon_writes() -> None:
     assert floats == set(rtde.POSE_REGISTERS)
     assert ints == {rtde.EPOCH_REGISTER, rtde.STATE_REGISTER, rtde.SEQ_REGISTER}
     assert acks == {rtde.ACK_REGISTER}
+    # the grasp along the part (docs/ur3.md), approached along its normal: the tool's z, not the base's
+    assert "pick = pose_trans(level, p[0, 0, 0, 0, tilt, 0])" in script
+    assert "above = pose_trans(pick, p[0, 0, -APPROACH, 0, 0, 0])" in script and "pose_add" not in script
     doc = (PROJECT_ROOT / "docs" / "ur3.md").read_text()
     for register in (f"input int {rtde.SEQ_REGISTER}", f"input int {rtde.STATE_REGISTER}",
                      f"output int {rtde.ACK_REGISTER}"):

@@ -3,16 +3,20 @@ target per robot ack, a lost controller reported and reconnected — the pipelin
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
+import numpy as np
 import pytest
+from helpers.grasp import angle_between_deg, expected_tool_axes
 from helpers.rtde_emulator import Emulator
 
 from daemon.calibration import RobotTransform
 from daemon.config import RtdeConfig
-from daemon.publish.rtde import RtdePublisher
+from daemon.publish.rtde import FLAG_REGISTER, FLAG_TILT_UNSURE, POSE_REGISTERS, SEQ_REGISTER, RtdePublisher
 from daemon.states import State
 
 pytestmark = pytest.mark.timeout(60)
@@ -57,6 +61,54 @@ def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_pa
         publish_until(pub, make, lambda: emu.control.state()["inputs"]["input_int_register_46"] != seq)
         second = emu.control.state()["inputs"]
         assert second["input_double_register_42"] == pytest.approx(0.4)  # the other pen
+    finally:
+        pub.stop()
+        emu.stop()
+
+
+def urscript_pick(inputs: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The pick pose the example URScript program builds from the registers: the point (m) and the rotation,
+    ``pose_trans(p[x, y, z, rpy2rotvec([π, 0, yaw])], p[0, 0, 0, 0, tilt, 0])``, in numpy."""
+    x, y, z, yaw, tilt = (inputs[f"input_double_register_{i}"] for i in POSE_REGISTERS)
+    c, s, ct, st = math.cos(yaw), math.sin(yaw), math.cos(tilt), math.sin(tilt)
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    rx_pi = np.diag([1.0, -1.0, -1.0])
+    ry = np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])
+    return np.array([x, y, z]), rz @ rx_pi @ ry
+
+
+def test_a_leaning_part_is_handed_over_as_the_grasp_along_it(ur_rtde: None, tmp_path: Path) -> None:
+    """The controller receives the pose of the grasp along the part: tool x along the leaning axis in the robot
+    base, the fingers (tool y) level across it; an unsure tilt arrives as 0 with its flag."""
+    robot = RobotTransform(((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0)), (400.0, 120.0, -15.0))
+    emu = Emulator("127.0.0.21", tmp_path / "state.json")
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.21", restart_s=0.2), robot)
+    parts = [SimpleNamespace(rank=0, class_id=1, position_mm=(210.5, -40.25, 35.5), yaw_deg=30.0, score=0.9,
+                             low_confidence=False, tilt_deg=-14.37, tilt_low_confidence=False),
+             SimpleNamespace(rank=1, class_id=1, position_mm=(20.0, 30.0, 12.0), yaw_deg=120.0, score=0.8,
+                             low_confidence=False, tilt_deg=0.0, tilt_low_confidence=True)]
+
+    def make(n: int) -> SimpleNamespace:
+        return SimpleNamespace(state=State.READY, message="", targets=parts[:], number=n)
+
+    seq = f"input_int_register_{SEQ_REGISTER}"
+    try:
+        publish_until(pub, make, lambda: emu.control.state()["inputs"].get(seq, 0) != 0)
+        first = emu.control.state()["inputs"]
+        point, rotation = urscript_pick(first)
+        np.testing.assert_allclose(point, [(400.0 + 40.25) / 1000, (120.0 - 210.5) / 1000, (-15.0 + 35.5) / 1000],
+                                   atol=1e-9)
+        axes = expected_tool_axes(np.asarray(robot.R), 30.0, -14.37)
+        assert angle_between_deg(cv2.Rodrigues(rotation)[0].ravel(), axes) < 0.1
+        assert first[f"input_int_register_{FLAG_REGISTER}"] == 0
+        parts.pop(0)  # picked
+        emu.control.set_outputs(output_int_register_36=first[seq])
+        publish_until(pub, make, lambda: emu.control.state()["inputs"][seq] != first[seq])
+        second = emu.control.state()["inputs"]
+        _, rotation = urscript_pick(second)
+        assert angle_between_deg(cv2.Rodrigues(rotation)[0].ravel(), expected_tool_axes(np.asarray(robot.R), 120.0,
+                                                                                        0.0)) < 0.1
+        assert second[f"input_int_register_{FLAG_REGISTER}"] == FLAG_TILT_UNSURE
     finally:
         pub.stop()
         emu.stop()

@@ -6,10 +6,12 @@ worker process (daemon/publish/worker.py); a thread of the daemon talks to it wi
 restarts it when it does not answer, and reports ``robot disconnected`` meanwhile. The pipeline only hands
 over its latest cycle, so nothing here can stall it.
 
-Registers (upper range, clear of 47 that ur_rtde uses itself): input doubles 42–46 = x, y, z (m, robot
-base), yaw (rad about base z, for a top-down grasp), score; input ints 42 = class id, 43 = low-confidence
-flag, 44 = daemon epoch, 45 = daemon state code (the robot program waits while it is not READY), 46 =
-sequence number, written last; the robot program acks in output int 36.
+Registers (upper range, clear of 47 that ur_rtde uses itself; ur_rtde writes no others): input doubles 42–46 =
+x, y, z (m, robot base), yaw (rad about base z) and tilt (rad about the tool's y) of the grasp along the part
+(daemon/publish/robot_frame.py): the TCP pose is ``pose_trans(p[x, y, z, rpy2rotvec([π, 0, yaw])], p[0, 0, 0,
+0, tilt, 0])``. Input ints 42 = class id, 43 = flags (FLAG_*), 44 = daemon epoch, 45 = daemon state code (the
+robot program waits while it is not READY), 46 = sequence number, written last; the robot program acks in
+output int 36.
 """
 
 from __future__ import annotations
@@ -27,17 +29,19 @@ from daemon.config import RtdeConfig
 from daemon.publish.arbiter import Arbiter
 from daemon.publish.handshake import Handshake, TargetRecord
 from daemon.publish.publisher import CycleLike, NoCycle
-from daemon.publish.robot_frame import base_yaw_rad, tcp_pose
+from daemon.publish.robot_frame import base_axis_rad, base_point_mm
 from daemon.publish.worker import SupervisedWorker
 from daemon.states import State
 
 log = logging.getLogger("binpick.rtde")
 
-POSE_REGISTERS = (42, 43, 44, 45)
-"""Input doubles: x, y, z (m, robot base) and yaw (rad about base z)."""
-SCORE_REGISTER = 46
+POSE_REGISTERS = (42, 43, 44, 45, 46)
+"""Input doubles: x, y, z (m, robot base), yaw (rad about base z) and tilt (rad about the tool's y) of the grasp."""
 CLASS_REGISTER, FLAG_REGISTER, EPOCH_REGISTER, STATE_REGISTER, SEQ_REGISTER = 42, 43, 44, 45, 46
-"""Input ints: class id, low-confidence flag, daemon epoch, daemon state code, sequence number (written last)."""
+"""Input ints: class id, flags, daemon epoch, daemon state code, sequence number (written last)."""
+FLAG_LOW_CONFIDENCE, FLAG_TILT_UNSURE = 1, 2
+"""Bits of the flags register: the height came from the configured part height (depth missing); the depth could
+not say how the part leans (the tilt is 0)."""
 ACK_REGISTER = 36
 """Output int the robot program writes the picked sequence number to."""
 
@@ -116,12 +120,15 @@ class RtdePublisher:
         self._retry_at = time.monotonic() + self.config.restart_s
 
     def to_robot(self, record: TargetRecord) -> tuple[list[tuple[int, float]], list[tuple[int, int]]]:
-        """Register writes for one target (board mm → robot base m), the sequence number last."""
-        p = tcp_pose(self.robot, (record.x_mm, record.y_mm, record.h_mm), record.yaw_deg)
-        yaw = base_yaw_rad(self.robot, record.yaw_deg)
-        doubles = [*zip(POSE_REGISTERS, (p[0], p[1], p[2], yaw), strict=True), (SCORE_REGISTER, record.score)]
-        ints = [(CLASS_REGISTER, record.class_id), (FLAG_REGISTER, int(record.low_confidence)),
-                (EPOCH_REGISTER, self.epoch), (SEQ_REGISTER, record.seq)]
+        """Register writes for one target (board mm → robot base m, the grasp along the part), the sequence number
+        last."""
+        p = base_point_mm(self.robot, record.position_mm) / 1000.0
+        yaw, tilt = base_axis_rad(self.robot, record.yaw_deg, record.tilt_deg)
+        doubles = list(zip(POSE_REGISTERS, (p[0], p[1], p[2], yaw, tilt), strict=True))
+        flags = ((FLAG_LOW_CONFIDENCE if record.low_confidence else 0)
+                 | (FLAG_TILT_UNSURE if record.tilt_low_confidence else 0))
+        ints = [(CLASS_REGISTER, record.class_id), (FLAG_REGISTER, flags), (EPOCH_REGISTER, self.epoch),
+                (SEQ_REGISTER, record.seq)]
         return doubles, ints
 
     def start(self) -> None:
