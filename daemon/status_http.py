@@ -8,7 +8,9 @@ and why, timings; it polls the API each second), ``/api/status``, ``/api/targets
 (``rank`` 0 is the next pick), then the objects that are not pickable. Each object carries ``pickable`` (bool),
 ``reason`` (null, or why it is not pickable: ``score``, ``clearance``, ``near_wall``… see
 :class:`daemon.reasons.Reason`) and ``reason_code`` (0, or that reason's code as on Modbus); a not-pickable
-object's ``rank`` is null. Filter on ``pickable`` to get the targets alone.
+object's ``rank`` is null. Filter on ``pickable`` to get the targets alone. ``tilt_deg`` is how steeply the part's
+axis rises along ``yaw_deg``'s direction; ``tilt_low_confidence`` is true where the depth cannot say (the tilt is
+then 0).
 Only GET and HEAD are answered (405 otherwise). Binds to loopback unless told otherwise; stdlib only.
 """
 

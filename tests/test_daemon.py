@@ -122,7 +122,8 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
         d = abs(t["yaw_deg"] - best.yaw_deg) % 180
         pairs.append((float(np.linalg.norm(np.subtract(t["position_mm"], best.position_mm))), min(d, 180 - d)))
     return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type,
-            "page": page, "registers": reg.decode_block(registers), "mbpoll": mbpoll_out, "truth": truth}
+            "page": page, "registers": reg.decode_block(registers), "mbpoll": mbpoll_out, "truth": truth,
+            "targets": targets}
 
 
 def test_the_plc_reads_a_true_target_over_modbus(daemon_run: dict) -> None:
@@ -132,6 +133,16 @@ def test_the_plc_reads_a_true_target_over_modbus(daemon_run: dict) -> None:
     position = (r["target_x"], r["target_y"], r["target_h"])
     err = min(np.linalg.norm(np.subtract(position, o.position_mm)) for o in daemon_run["truth"])
     assert err <= 5.0, (position, err)
+
+
+def test_every_target_carries_its_tilt_in_the_api_and_on_modbus(daemon_run: dict) -> None:
+    """/api/targets gives each object's tilt (°) and whether the depth could tell it; the PLC reads the offered
+    target's tilt and that flag in the registers appended for them."""
+    targets = daemon_run["targets"]
+    assert targets and all({"tilt_deg", "tilt_low_confidence"} <= t.keys() for t in targets), targets
+    assert all(isinstance(t["tilt_deg"], float) and -90 < t["tilt_deg"] < 90 for t in targets)
+    r = daemon_run["registers"]
+    assert -90 < r["target_tilt"] < 90 and r["target_tilt_low_confidence"] in (0, 1)
 
 
 def test_mbpoll_sees_the_target_sequence_number(daemon_run: dict, require_tool: Callable[[str], str]) -> None:
@@ -146,6 +157,8 @@ def test_status_page_of_the_running_daemon_in_chromium(daemon_run: dict, require
     dom = daemon_run["page"]["dom"]
     assert re.search(r'<span id="state" class="ok">ready</span>', dom), dom[:2000]
     assert re.search(r'<img[^>]* src="/snapshot\.jpg\?t=\d+"', dom), "annotated frame not shown"
+    picks = re.search(r'<table id="targets">(.*?)</table>', dom, re.S)
+    assert picks and "<th" in picks[1] and ">tilt_deg</th>" in picks[1], dom[:3000]  # each target's tilt
     image = cv2.imread(str(daemon_run["page"]["png"]), cv2.IMREAD_COLOR)
     assert image is not None and len(np.unique(image.reshape(-1, 3), axis=0)) > 200
 

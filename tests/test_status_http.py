@@ -31,11 +31,15 @@ STATUS: dict[str, Any] = {
     "model": {"name": "drbox-compact", "precision": "int8"}, "uptime_s": 3725.0, "version": "0.1.0",
 }
 TARGETS: list[dict[str, Any]] = [
-    {"seq": 41, "x_m": 0.1234, "y_m": -0.2561, "z_m": 0.0453, "yaw_deg": 37.5, "score": 0.97, "status": "ready"},
-    {"seq": 42, "x_m": 0.2010, "y_m": -0.1804, "z_m": 0.0391, "yaw_deg": -12.0, "score": 0.93, "status": "ready"},
-    {"seq": 43, "x_m": 0.0702, "y_m": -0.3318, "z_m": 0.0312, "yaw_deg": 88.1, "score": 0.88, "status": "ready"},
-    {"seq": 44, "x_m": 0.1502, "y_m": -0.2018, "z_m": 0.0215, "yaw_deg": 4.0, "score": 0.71, "status": "left",
-     "pickable": False, "reason": "clearance", "reason_code": 8},
+    {"seq": 41, "x_m": 0.1234, "y_m": -0.2561, "z_m": 0.0453, "yaw_deg": 37.5, "tilt_deg": 14.37,
+     "tilt_low_confidence": False, "score": 0.97, "status": "ready"},
+    {"seq": 42, "x_m": 0.2010, "y_m": -0.1804, "z_m": 0.0391, "yaw_deg": -12.0, "tilt_deg": -6.5,
+     "tilt_low_confidence": False, "score": 0.93, "status": "ready"},
+    {"seq": 43, "x_m": 0.0702, "y_m": -0.3318, "z_m": 0.0312, "yaw_deg": 88.1, "tilt_deg": 0.0,
+     "tilt_low_confidence": True, "score": 0.88, "status": "ready"},
+    {"seq": 44, "x_m": 0.1502, "y_m": -0.2018, "z_m": 0.0215, "yaw_deg": 4.0, "tilt_deg": 31.0,
+     "tilt_low_confidence": False, "score": 0.71, "status": "left", "pickable": False, "reason": "too_steep",
+     "reason_code": 6},
 ]
 METRICS = [
     Metric("binpick_cycles_total", "Perception cycles run.", "counter", 1234),
@@ -370,8 +374,11 @@ def test_page_in_chromium(server: StatusServer, tmp_path: Path, require_tool: Ca
     picks = re.search(r'<table id="targets">(.*?)</table>', dom, re.S)
     left_out = re.search(r'<table id="rejected">(.*?)</table>', dom, re.S)
     assert picks and left_out, dom[:3000]
-    assert '<td class="num">44</td>' in left_out[1] and '<td class="bad">clearance</td>' in left_out[1]
-    assert '<td class="num">44</td>' not in picks[1] and "clearance" not in picks[1]  # no target
+    assert '<td class="num">44</td>' in left_out[1] and '<td class="bad">too_steep</td>' in left_out[1]
+    assert '<td class="num">44</td>' not in picks[1] and "too_steep" not in picks[1]  # no target
+    assert '<th class="num">tilt_deg</th>' in picks[1] and '<th>tilt_low_confidence</th>' in picks[1]  # the tilt
+    assert all(f'<td class="num">{v}</td>' in picks[1] for v in ("14.370", "-6.500", "0.000"))
+    assert '<td class="num">31</td>' in left_out[1]
     assert "detect" in dom and "markers_missing" in dom
 
     png = tmp_path / "status.png"
