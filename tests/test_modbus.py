@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import subprocess
@@ -250,9 +251,13 @@ def test_a_plc_reads_the_tilt_and_the_grasp_along_a_leaning_part(publisher, clie
     axes = expected_tool_axes(np.asarray(TILTED_ROBOT.R), LEANING.yaw_deg, LEANING.tilt_deg)
     assert angle_between_deg(grasp, axes) < 0.02  # 0.0001 rad steps
     assert angle_between_deg([m["robot_rx"], m["robot_ry"], m["robot_rz"]], axes) > 14  # v1: the top-down grasp
+    pub.publish(Cycle(2, [dataclasses.replace(LEANING, tilt_deg=-9.0)]))  # measured anew: the offer stays as it was
+    m = read_map(client)
+    assert (m["target_seq"], m["target_tilt"]) == (1, -14.37)
+    assert angle_between_deg([m["robot_grasp_rx"], m["robot_grasp_ry"], m["robot_grasp_rz"]], axes) < 0.02
     assert not client.write_register(F["ack_seq"].address, 1, device_id=UNIT).isError()
     command(client, 2, 1)  # next: a part whose tilt the depth could not measure
-    pub.publish(Cycle(2, [Tgt((20.0, 30.0, 12.0), yaw_deg=30.0, tilt_low_confidence=True)]))
+    pub.publish(Cycle(3, [Tgt((20.0, 30.0, 12.0), yaw_deg=30.0, tilt_low_confidence=True)]))
     m = read_map(client)
     assert (m["target_seq"], m["target_tilt"], m["target_tilt_low_confidence"]) == (2, 0, 1)
     flat = [m["robot_grasp_rx"], m["robot_grasp_ry"], m["robot_grasp_rz"]]
