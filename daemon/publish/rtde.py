@@ -6,8 +6,8 @@ worker process (daemon/publish/worker.py); a thread of the daemon talks to it wi
 restarts it when it does not answer, and reports ``robot disconnected`` meanwhile. The pipeline only hands
 over its latest cycle, so nothing here can stall it.
 
-Registers (upper range, clear of 47 that ur_rtde uses itself; ur_rtde writes no others): input doubles 42–46 =
-x, y, z (m, robot base), yaw (rad about base z) and tilt (rad about the tool's y) of the grasp along the part
+Registers (upper range, clear of 47 that ur_rtde uses itself; its IO interface writes 42–46 only): input doubles
+42–46 = x, y, z (m, robot base), yaw (rad about base z) and tilt (rad about the tool's y) of the grasp along the part
 (daemon/publish/robot_frame.py): the TCP pose is ``pose_trans(p[x, y, z, rpy2rotvec([π, 0, yaw])], p[0, 0, 0,
 0, tilt, 0])``. Input ints 42 = class id, 43 = flags (FLAG_*), 44 = daemon epoch, 45 = daemon state code (the
 robot program waits while it is not READY), 46 = sequence number, written last; the robot program acks in
