@@ -52,9 +52,9 @@ class TargetRecord:
     yaw_deg: float
     score: float
     low_confidence: bool
-    tilt_deg: float = 0.0
+    tilt_deg: float
     """How steeply the part's axis rises along the yaw's direction (:attr:`daemon.pose.Pose.tilt_deg`)."""
-    tilt_low_confidence: bool = False
+    tilt_low_confidence: bool
     """True when the depth could not say how the part leans (``tilt_deg`` is then 0)."""
 
     @property

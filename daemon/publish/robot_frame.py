@@ -18,7 +18,7 @@ import numpy as np
 from daemon.calibration import RobotTransform
 
 
-def part_axis(yaw_deg: float, tilt_deg: float = 0.0) -> np.ndarray:
+def part_axis(yaw_deg: float, tilt_deg: float) -> np.ndarray:
     """Unit vector along the part's axis in the right-handed board frame (z into the table), toward ``yaw_deg``:
     it rises (board −z) when ``tilt_deg`` is positive (FORMATS.md §2)."""
     a, t = math.radians(yaw_deg), math.radians(tilt_deg)
