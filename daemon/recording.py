@@ -70,6 +70,9 @@ class GroundTruthObject:
     yaw_deg: float | None = None
     visible_fraction: float = 1.0
     class_name: str = "pen"
+    tilt_deg: float | None = None
+    """The long axis's angle above the table, in (−90, 90), positive when it rises toward ``yaw_deg``'s direction
+    (optional: None where not labelled)."""
 
     @property
     def difficult(self) -> bool:
@@ -82,6 +85,8 @@ class GroundTruthObject:
             out["position_mm"] = [round(float(v), 3) for v in self.position_mm]
         if self.yaw_deg is not None:
             out["yaw_deg"] = round(float(self.yaw_deg), 3)
+        if self.tilt_deg is not None:
+            out["tilt_deg"] = round(float(self.tilt_deg), 3)
         out["visible_fraction"] = round(float(self.visible_fraction), 4)
         out["class"] = self.class_name
         return out
@@ -173,8 +178,12 @@ def _parse_objects(value: Any, path: Path) -> list[GroundTruthObject]:
         vis = o.get("visible_fraction", 1.0)
         if not isinstance(vis, int | float) or not 0.0 <= vis <= 1.0:
             raise RecordingError(path, f"{where}.visible_fraction: expected a number in [0, 1]")
+        tilt = o.get("tilt_deg")
+        if tilt is not None and (isinstance(tilt, bool) or not isinstance(tilt, int | float) or not -90 < tilt < 90):
+            raise RecordingError(path, f"{where}.tilt_deg: expected a number in (-90, 90)")
         out.append(GroundTruthObject(tuple(rbox.tolist()), None if pos is None else tuple(pos.tolist()),
-                                     None if yaw is None else float(yaw), float(vis), str(o.get("class", "pen"))))
+                                     None if yaw is None else float(yaw), float(vis), str(o.get("class", "pen")),
+                                     None if tilt is None else float(tilt)))
     return out
 
 

@@ -48,7 +48,7 @@ def images(i: int) -> tuple[np.ndarray, np.ndarray]:
 
 OBJECTS = [
     GroundTruthObject(rbox=(120.5, 80.25, 70.0, 18.0, 37.5), position_mm=(227.8, 425.7, 16.9), yaw_deg=142.5,
-                      visible_fraction=0.93, class_name="pen"),
+                      visible_fraction=0.93, class_name="pen", tilt_deg=-12.25),
     GroundTruthObject(rbox=(10.0, 20.0, 30.0, 10.0, 0.0), position_mm=None, yaw_deg=None, visible_fraction=0.4,
                       class_name="marker-cap"),
 ]
@@ -135,7 +135,7 @@ def test_json_on_disk_follows_formats_md(rec: Path) -> None:
     assert meta["board"]["markers"] == {"0": [0.0, 0.0], "1": [600.0, 0.0], "2": [0.0, 590.0], "3": [600.0, 590.0]}
     frame = json.loads(frame_file(rec, 1, "json").read_text())
     assert frame["objects"][0] == {"rbox": [120.5, 80.25, 70.0, 18.0, 37.5], "position_mm": [227.8, 425.7, 16.9],
-                                   "yaw_deg": 142.5, "visible_fraction": 0.93, "class": "pen"}
+                                   "yaw_deg": 142.5, "tilt_deg": -12.25, "visible_fraction": 0.93, "class": "pen"}
     assert set(frame["objects"][1]) == {"rbox", "visible_fraction", "class"}  # optional fields left out
 
 
@@ -301,6 +301,9 @@ def test_truncated_png(rec: Path) -> None:
     (lambda d: d["objects"][0].update(visible_fraction="all"), "objects[0].visible_fraction"),
     (lambda d: d["objects"][0].update(position_mm=[1, 2]), "objects[0].position_mm: expected"),
     (lambda d: d["objects"][0].update(yaw_deg="north"), "objects[0].yaw_deg: expected a number"),
+    (lambda d: d["objects"][0].update(tilt_deg=90), "objects[0].tilt_deg: expected a number in (-90, 90)"),
+    (lambda d: d["objects"][1].update(tilt_deg="up"), "objects[1].tilt_deg: expected a number in (-90, 90)"),
+    (lambda d: d["objects"][0].update(tilt_deg=True), "objects[0].tilt_deg: expected a number"),
     (lambda d: d.update(objects={"rbox": [1, 2, 3, 4, 5]}), "objects: expected an array"),
     (lambda d: d.update(K=[[1, 0], [0, 1]]), "K: expected finite numbers of shape (3, 3)"),
     (lambda d: d.update(timestamp_s="noon"), "timestamp_s: expected a number"),

@@ -70,6 +70,30 @@ def test_rbox_angle_follows_the_screen_convention(paper_set: Path) -> None:
             assert min(diff, 180 - diff) < 4.0
 
 
+def test_tilt_follows_the_pens_end_points_and_the_yaw_direction(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """FORMATS.md §2: the tilt is the axis's angle above the table, positive when the end at position + ½L·(cos yaw,
+    sin yaw) is the higher one; frame 3 of seed 7 has pens leaning across others, both ways along their yaw."""
+    generate(tmp_path, 4, seed=7, preset="paper", progress=False)
+    assert cli(["dataset", "check", str(tmp_path)]) == 0
+    capsys.readouterr()
+    written = Recording(tmp_path).read(3).objects
+    pens = generate_frame(7, 3, PRESETS["paper"], Board()).scene.pens
+    leaning = {1.0: 0, -1.0: 0}
+    for o in written:
+        pen = min(pens, key=lambda p: float(np.linalg.norm(p.top_centre()[:2] - np.array(o.position_mm[:2]))))
+        ends = pen.centre + np.outer([-pen.half_length, pen.half_length], pen.R[:, 0])
+        yaw = np.deg2rad(o.yaw_deg)
+        ahead = np.array(o.position_mm[:2]) + pen.half_length * np.array([np.cos(yaw), np.sin(yaw)])
+        far, near = sorted(ends, key=lambda e: -float(np.linalg.norm(e[:2] - ahead)))
+        rise = float(-near[2] - -far[2])  # heights are −z: the end toward the yaw's direction minus the other
+        assert o.tilt_deg == pytest.approx(np.degrees(np.arcsin(rise / (2 * pen.half_length))), abs=2e-3)
+        assert -90 < o.tilt_deg < 90
+        if abs(o.tilt_deg) >= 5:
+            leaning[float(np.sign(o.tilt_deg))] += 1
+    assert leaning[1.0] and leaning[-1.0]
+
+
 def test_generation_is_deterministic_and_worker_independent(tmp_path: Path) -> None:
     generate(tmp_path / "a", 3, seed=5, preset="random", progress=False)
     generate(tmp_path / "b", 3, seed=5, preset="random", workers=2, progress=False)

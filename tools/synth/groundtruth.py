@@ -1,4 +1,4 @@
-"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw and visible fraction of each pen.
+"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw, tilt and visible fraction of each pen.
 
 The rbox is aligned with the pen's projected axis and encloses its full projected silhouette (occluded parts
 included), mapped into the ROI by the homography of the true marker centres.
@@ -44,12 +44,20 @@ def pen_rbox(scene: Scene, pen: Pen, H: np.ndarray) -> tuple[float, float, float
     return float(centre[0]), float(centre[1]), float(length), float(width), angle
 
 
-def pen_position(pen: Pen) -> tuple[tuple[float, float, float], float]:
-    """Pick point (x, y, h) in board mm (h above the table) and yaw in the board plane."""
+def pen_position(pen: Pen) -> tuple[tuple[float, float, float], float, float]:
+    """Pick point (x, y, h) in board mm (h above the table), yaw in the board plane and tilt (FORMATS.md §2).
+
+    The yaw is the axis's direction folded into [0, 180); the tilt is the axis's angle above the table, positive
+    when the axis rises toward that direction (cos yaw, sin yaw). World z points into the table, so the axis
+    rises along itself by −z.
+    """
     top = pen.top_centre()
     axis = pen.R[:, 0]
-    yaw = float(np.degrees(np.arctan2(axis[1], axis[0]))) % 180.0
-    return (float(top[0]), float(top[1]), float(-top[2])), yaw
+    heading = float(np.degrees(np.arctan2(axis[1], axis[0])))
+    yaw = heading % 180.0
+    rise = float(np.degrees(np.arcsin(np.clip(-axis[2], -1.0, 1.0))))
+    tilt = rise if heading % 360.0 < 180.0 else -rise  # the yaw folded the axis round: it rises the other way
+    return (float(top[0]), float(top[1]), float(-top[2])), yaw, tilt + 0.0  # + 0.0: flat is 0, never −0
 
 
 def ground_truth(scene: Scene, r: Render, size_px: int) -> list[GroundTruthObject]:
@@ -60,7 +68,7 @@ def ground_truth(scene: Scene, r: Render, size_px: int) -> list[GroundTruthObjec
         if r.silhouette_px[i] == 0:
             continue
         visible = int(np.count_nonzero(r.ids == PEN_ID0 + i))
-        position, yaw = pen_position(pen)
+        position, yaw, tilt = pen_position(pen)
         objects.append(GroundTruthObject(pen_rbox(scene, pen, H), position, yaw,
-                                         min(1.0, visible / r.silhouette_px[i]), "pen"))
+                                         min(1.0, visible / r.silhouette_px[i]), "pen", tilt))
     return objects
