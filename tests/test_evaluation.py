@@ -6,6 +6,7 @@ needs a particular overlap pattern; one test checks the defaults from ``daemon.g
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from shapely.geometry import Polygon
 import tools.evaluation.report as report_mod
 from daemon.geometry.rbox import rbox_to_corners
 from tools.evaluation.ap import EvalFrame, ariou180, average_precision, match_frame, polygon_iou, voc_ap11
-from tools.evaluation.pose_errors import orientation_error_deg, pose_block
+from tools.evaluation.pose_errors import orientation_error_deg, pose_block, tilt_error_deg
 from tools.evaluation.report import build_report, evaluate, hard_cases, plot_pr_curves, pr_curves, write_report
 
 
@@ -253,6 +254,29 @@ def test_pose_block_over_no_match_has_null_statistics() -> None:
     assert '"mean": null' in text and json.loads(text) == block
 
 
+@pytest.mark.parametrize(("pred_tilt", "pred_yaw", "true_tilt", "true_yaw", "expected"), [
+    (10.0, 30.0, 12.0, 30.0, 2.0),  # same direction
+    (-10.0, 179.0, 10.0, 1.0, 0.0),  # the same axis seen from its other end: rising the other way is right
+    (10.0, 179.0, 10.0, 1.0, 20.0),  # ... and rising the same way is wrong by twice the tilt
+    (4.0, 60.0, -3.0, 0.0, 7.0),  # 60° apart: same direction, no flip
+    (4.0, 0.0, -3.0, 100.0, 1.0),  # 100° apart: opposite directions, flipped
+])
+def test_tilt_error_compares_along_the_truths_yaw(pred_tilt: float, pred_yaw: float, true_tilt: float,
+                                                   true_yaw: float, expected: float) -> None:
+    assert float(tilt_error_deg(pred_tilt, pred_yaw, true_tilt, true_yaw)) == pytest.approx(expected)
+
+
+def test_pose_block_tilt_errors_over_the_truths_with_a_tilt_and_over_the_leaning_ones() -> None:
+    """Errors 2 (leaning, 10° true), none (no true tilt), 1 (flat, 2° true), 0 (leaning, −8° true, the other end)."""
+    block = pose_block(np.zeros((4, 3)), [0.0, 0.0, 0.0, 170.0], np.zeros((4, 3)), [0.0, 0.0, 0.0, 0.0],
+                       [12.0, 5.0, 3.0, 8.0], [10.0, np.nan, 2.0, -8.0])
+    assert block["tilt_error_deg"] == pytest.approx({"mean": 1.0, "p95": 1.9, "max": 2.0, "matched": 3})
+    assert block["tilt_error_deg_leaning"] == pytest.approx({"mean": 1.0, "p95": 1.9, "max": 2.0, "matched": 2})
+    none = pose_block([[0.0, 0.0, 0.0]], [0.0], [[0.0, 0.0, 0.0]], [0.0], [3.0], [np.nan])
+    assert none["tilt_error_deg"] == {"mean": None, "p95": None, "max": None, "matched": 0}
+    assert "tilt_error_deg" not in pose_block([[0.0, 0.0, 0.0]], [0.0], [[0.0, 0.0, 0.0]], [0.0])
+
+
 # --- report -----------------------------------------------------------------------------------------------
 
 FORMATS_EXAMPLE = json.loads("""
@@ -265,13 +289,17 @@ FORMATS_EXAMPLE = json.loads("""
     "position_error_mm": {"mean": 0.0, "median": 0.0, "p95": 0.0, "max": 0.0},
     "axis_abs_error_mm": {"x": 0.0, "y": 0.0, "h": 0.0},
     "orientation_error_deg": {"mean": 0.0, "p95": 0.0, "max": 0.0},
-    "swapped_90": 0
+    "swapped_90": 0,
+    "tilt_error_deg": {"mean": 0.0, "p95": 0.0, "max": 0.0, "matched": 0}
   },
   "model": "models/<file>.onnx",
   "pose_method": "metric"
 }
 """)
 """Literal copy of the FORMATS.md §3 example."""
+UNTILTED_EXAMPLE = {**FORMATS_EXAMPLE, "pose": {k: v for k, v in FORMATS_EXAMPLE["pose"].items()
+                                                if k != "tilt_error_deg"}}
+"""The example for ground truth without ``tilt_deg``: ``tilt_error_deg`` is present only where it has it."""
 
 
 def same_shape(a: object, b: object) -> bool:
@@ -297,7 +325,7 @@ def pose_frames() -> list[EvalFrame]:
 def test_report_has_exactly_the_formats_keys() -> None:
     report = build_report(evaluate(pose_frames(), shapely_iou, shapely_iou), model="models/x.onnx",
                           pose_method="metric")
-    assert same_shape(report, FORMATS_EXAMPLE)
+    assert same_shape(report, UNTILTED_EXAMPLE)
     assert (report["frames"], report["objects"], report["difficult"], report["detections"]) == (2, 4, 1, 3)
     # 3 positives, one TP then one FP (the difficult detection is ignored): precision 1 up to recall 1/3
     assert report["ap11"]["0.5"] == pytest.approx(4 / 11)
@@ -307,6 +335,19 @@ def test_report_has_exactly_the_formats_keys() -> None:
     assert pose["position_error_mm"]["max"] == pytest.approx(np.sqrt(26.0))
     assert pose["axis_abs_error_mm"] == pytest.approx({"x": 3.0, "y": 4.0, "h": 1.0})
     assert pose["orientation_error_deg"]["mean"] == pytest.approx(2.0)
+
+
+def test_report_with_true_tilts_has_the_formats_tilt_error() -> None:
+    """Frame 0's true positive leans 10° and is predicted at 7°, from its other end (yaw 179° against 1°: −7°);
+    the report is the §3 example's shape, with the optional leaning statistic beside it."""
+    f0, f1 = pose_frames()
+    tilted = [dataclasses.replace(f0, det_tilt_deg=np.array([-7.0, 0.0, 0.0]), gt_tilt_deg=np.array([10.0, 0.0])),
+              dataclasses.replace(f1, gt_tilt_deg=np.array([np.nan, 3.0]))]
+    report = build_report(evaluate(tilted, shapely_iou, shapely_iou), model="m", pose_method="metric")
+    leaning = report["pose"].pop("tilt_error_deg_leaning")
+    assert same_shape(report, FORMATS_EXAMPLE)
+    assert report["pose"]["tilt_error_deg"] == pytest.approx({"mean": 3.0, "p95": 3.0, "max": 3.0, "matched": 1})
+    assert leaning == report["pose"]["tilt_error_deg"]
 
 
 def test_objects_never_found_leave_out_the_difficult_and_count_unresolved_frames() -> None:
@@ -329,7 +370,7 @@ def test_hard_cases_are_the_objects_never_found_and_the_worst_matches() -> None:
 
 def test_report_without_any_match_keeps_the_shape() -> None:
     report = build_report(evaluate([frame([], [], GT4)], shapely_iou, shapely_iou), model="m", pose_method="paper")
-    assert same_shape(report, FORMATS_EXAMPLE)
+    assert same_shape(report, UNTILTED_EXAMPLE)
     assert report["pose"]["matched"] == 0 and report["pose"]["position_error_mm"]["max"] is None
 
 

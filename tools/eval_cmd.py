@@ -31,6 +31,7 @@ from daemon.stage_timer import StageTimes
 from tools import pipeline_args
 from tools.evaluation.ap import EvalFrame, ariou180, match_frame
 from tools.evaluation.picks import FramePicks, frame_picks, picks_block
+from tools.evaluation.pose_errors import LEANING_DEG
 from tools.evaluation.report import (
     HardCase,
     build_report,
@@ -115,7 +116,9 @@ def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perc
                        gt_classes=np.ones(len(objs), np.int64),
                        det_position_mm=np.array([p.position_mm for p in result.poses], float).reshape(-1, 3),
                        det_yaw_deg=np.array([p.yaw_deg for p in result.poses], float),
-                       gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float))
+                       gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float),
+                       det_tilt_deg=np.array([p.tilt_deg for p in result.poses], float),
+                       gt_tilt_deg=np.array([np.nan if o.tilt_deg is None else o.tilt_deg for o in objs], float))
         frames.append(ef)
         order = _picks(result, rules, operating, f.depth, f.K)
         picks.append(frame_picks(ef.det_position_mm[order], ef.det_yaw_deg[order], gt_pos, ef.gt_yaw_deg))
@@ -255,6 +258,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"pose ({pose_method}, {pose['matched']} matched): position mean {pe['mean']:.2f} / max "
               f"{pe['max']:.2f} mm, |h| {pose['axis_abs_error_mm']['h']:.2f} mm, yaw mean {oe['mean']:.2f}°, "
               f"90° swaps {pose['swapped_90']}")
+        if "tilt_error_deg" in pose:
+            te, tl = pose["tilt_error_deg"], pose["tilt_error_deg_leaning"]
+            print(f"tilt error mean {_stat(te['mean'])} / p95 {_stat(te['p95'])}° over {te['matched']}; leaning "
+                  f"(|tilt| >= {LEANING_DEG:g}°) mean {_stat(tl['mean'])} / p95 {_stat(tl['p95'])}° over "
+                  f"{tl['matched']}")
     if is_recording:
         pk = report["picks"]
         first, every = pk["first"], pk["all"]

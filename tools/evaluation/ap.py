@@ -66,6 +66,7 @@ _FIELDS: tuple[tuple[str, type, int | None, str], ...] = (
     ("det_yaw_deg", np.float64, None, "det"), ("gt_boxes", np.float64, 5, "gt"),
     ("gt_difficult", np.bool_, None, "gt"), ("gt_classes", np.int64, None, "gt"),
     ("gt_position_mm", np.float64, 3, "gt"), ("gt_yaw_deg", np.float64, None, "gt"),
+    ("det_tilt_deg", np.float64, None, "det"), ("gt_tilt_deg", np.float64, None, "gt"),
 )
 """EvalFrame fields: name, dtype, row width (None: scalars), and whose count of rows they must have."""
 
@@ -99,6 +100,10 @@ class EvalFrame:
     """(M, 3) true ``position_mm``."""
     gt_yaw_deg: np.ndarray | None = None
     """(M,) true yaw."""
+    det_tilt_deg: np.ndarray | None = None
+    """(N,) predicted tilt (FORMATS.md §2's convention, along the predicted yaw)."""
+    gt_tilt_deg: np.ndarray | None = None
+    """(M,) true tilt, NaN for an object labelled without one (None: no object has one)."""
 
     def __post_init__(self) -> None:
         """Coerce every field to a checked NumPy array so that matching never meets a ragged input."""

@@ -56,7 +56,9 @@ class Evaluation:
 
 
 def _pose(frames: Sequence[EvalFrame], matches: Sequence[FrameMatch]) -> dict[str, Any]:
-    """Pose block over the true-positive pairs of ``matches``; frames with such pairs must carry poses."""
+    """Pose block over the true-positive pairs of ``matches``; frames with such pairs must carry poses. The tilt
+    errors are in it where some frame's truth carries a tilt; a frame without predicted tilts counts its as 0."""
+    tilted = any(f.gt_tilt_deg is not None and np.isfinite(f.gt_tilt_deg).any() for f in frames)
     pairs = []
     for k, (f, m) in enumerate(zip(frames, matches, strict=True)):
         if not m.tp.any():
@@ -65,10 +67,12 @@ def _pose(frames: Sequence[EvalFrame], matches: Sequence[FrameMatch]) -> dict[st
         if any(p is None for p in poses):
             raise ValueError(f"frame {k}: matched detections but no det/gt position_mm and yaw_deg arrays")
         g = m.gt_index[m.tp]
-        pairs.append((f.det_position_mm[m.tp], f.det_yaw_deg[m.tp], f.gt_position_mm[g], f.gt_yaw_deg[g]))
-    if not pairs:
-        return pose_block([], [], [], [])
-    return pose_block(*(np.concatenate(column) for column in zip(*pairs, strict=True)))
+        det_tilt = np.zeros(len(m.tp)) if f.det_tilt_deg is None else f.det_tilt_deg
+        gt_tilt = np.full(len(f.gt_boxes), np.nan) if f.gt_tilt_deg is None else f.gt_tilt_deg
+        pairs.append((f.det_position_mm[m.tp], f.det_yaw_deg[m.tp], f.gt_position_mm[g], f.gt_yaw_deg[g],
+                      det_tilt[m.tp], gt_tilt[g]))
+    columns = [np.concatenate(c) for c in zip(*pairs, strict=True)] if pairs else [[]] * 6
+    return pose_block(*columns[:4], *(columns[4:] if tilted else (None, None)))
 
 
 def _unmatched(frame: EvalFrame, match: FrameMatch) -> np.ndarray:
