@@ -92,7 +92,8 @@ class PickRules:
     """Pick points farther than this from the robot base origin are left out (a UR3 reaches 500 mm); 0, or no
     robot calibration: not checked."""
     max_tilt_deg: Annotated[float, Between(0, 90)] = 90.0
-    """Parts whose axis rises more steeply than this (:attr:`daemon.pose.Pose.tilt_deg`) are left out; 90: none."""
+    """Parts whose axis rises more steeply than this (:attr:`daemon.pose.Pose.tilt_deg`) are left out; 90: none.
+    A tilt the depth cannot say (``Pose.tilt_low_confidence``) is 0, so this rule does not leave that part out."""
 
     def __post_init__(self) -> None:
         """A polygon of one or two corners encloses nothing: refused rather than silently no bin filter."""

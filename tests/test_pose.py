@@ -12,11 +12,15 @@ import pytest
 
 from daemon.board import Board
 from daemon.markers import BoardPose, MarkerDetector, locate_roi, roi_homography
+from daemon.picking import Candidate, PickRules, select_picks
+from daemon.pose import Pose
 from daemon.pose.ends import find_end, middle_offset, pick_point_shift, reach
 from daemon.pose.metric import boxes_in_roi, metric_poses
 from daemon.pose.paper import paper_pose
-from daemon.pose.top_line import fit_height_along_axis
+from daemon.pose.top_line import LineSupport, fit_height_along_axis, line_support
+from daemon.pose.tuning import DEFAULT_TUNING
 from daemon.projection import camera_height_mm, outlines_px
+from daemon.reasons import Reason
 from daemon.recording import Recording
 from tools.synth.generate import generate
 from tools.synth.groundtruth import ground_truth
@@ -121,6 +125,114 @@ def test_a_pen_covered_by_a_higher_and_over_a_lower_neighbour_keeps_its_height()
     assert heights == pytest.approx([20.0, 35.0, 10.0], abs=0.6)
 
 
+def _paint_bar(depth: np.ndarray, centre: tuple[float, float], yaw_deg: float, h_mid: float, tilt_deg: float,
+               length: float = 130.0, width: float = 18.0, height: float = 800.0) -> np.ndarray:
+    """Paint the flat top of a bar (board mm) rising by ``tilt_deg`` along (cos yaw, sin yaw), seen by
+    :func:`_straight_down` where it lies higher than what is painted already; returns its box in the ROI."""
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    table = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=-1) * height + 275.0  # ray at h = 0
+    d = np.array([math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))])
+    n, k, c = np.array([-d[1], d[0]]), math.tan(math.radians(tilt_deg)), np.asarray(centre, float)
+    a = (table - 275.0) @ d
+    h = (h_mid + k * ((275.0 - c) @ d + a)) / (1.0 + k * a / height)  # the ray meets the top's plane
+    p = 275.0 + (table - 275.0) * (1.0 - h / height)[..., None]
+    on = (np.abs((p - c) @ d) <= length / 2 * math.cos(math.radians(tilt_deg))) & (np.abs((p - c) @ n) <= width / 2)
+    depth[on] = np.minimum(depth[on], np.rint(height - h[on]))
+    scale = 300.0 / 550.0 * height / (height - h_mid)  # ROI px per mm at the bar's middle
+    seen = 275.0 + (c - 275.0) * height / (height - h_mid)
+    return np.array([*(seen * 300.0 / 550.0), length * math.cos(math.radians(tilt_deg)) * scale, width * scale,
+                     -yaw_deg % 180.0])
+
+
+def _along_yaw(p: Pose, yaw_deg: float) -> float:
+    """The pose's tilt expressed along ``yaw_deg``'s direction (its own yaw may point the other way)."""
+    return p.tilt_deg if math.cos(math.radians(p.yaw_deg - yaw_deg)) > 0 else -p.tilt_deg
+
+
+@pytest.mark.parametrize(("yaw_deg", "tilt_deg"), [(30.0, 12.0), (100.0, -18.0), (0.0, 6.0)])
+def test_a_leaning_part_gets_its_tilt_within_half_a_degree(yaw_deg: float, tilt_deg: float) -> None:
+    pose = _straight_down()
+    depth = _flat_depth(pose, 0.0)
+    box = _paint_bar(depth, (260.0, 280.0), yaw_deg, 40.0, tilt_deg)
+    p, = metric_poses(box[None], np.linalg.inv(_roi_homography(pose)), depth, K, pose, fallback_height_mm=0.0,
+                      part_thickness_mm=0.0)
+    assert _along_yaw(p, yaw_deg) == pytest.approx(tilt_deg, abs=0.5)
+    assert not p.tilt_low_confidence and not p.low_confidence
+
+
+def test_a_pen_leaning_under_another_across_it_keeps_its_own_slope() -> None:
+    """A pen leaning 10° along board +y with a flat pen lying across its middle, 12 mm above it: each keeps its
+    own slope, also where the upper pen's box may not hide its depth (an unsure detection)."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    depth = _flat_depth(pose, 0.0)
+    boxes = np.array([_paint_bar(depth, (275.0, 260.0), 90.0, 30.0, 10.0),
+                      _paint_bar(depth, (270.0, 262.0), 5.0, 42.0, 0.0)])
+    for occluders in (None, np.array([True, False])):
+        leaning, across = metric_poses(boxes, H_inv, depth, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0,
+                                       occluders=occluders)
+        assert _along_yaw(leaning, 90.0) == pytest.approx(10.0, abs=0.5) and not leaning.tilt_low_confidence
+        assert across.tilt_deg == pytest.approx(0.0, abs=0.5) and not across.tilt_low_confidence
+
+
+def _only_middle(depth: np.ndarray, half_mm: float, height: float = 800.0) -> np.ndarray:
+    """``depth`` without depth where the pixels' rays meet the table farther than ``half_mm`` from board x = 275."""
+    table_x = (np.arange(depth.shape[1]) - K[0, 2]) / K[0, 0] * height + 275.0
+    out = depth.copy()
+    out[:, np.abs(table_x - 275.0) > half_mm] = 0
+    return out
+
+
+def test_a_tilt_the_depth_cannot_bear_out_is_zero_and_flagged() -> None:
+    """A leaning part seen over 25 mm of its axis only (the rest without depth: fewer than ``min_tilt_span_mm``),
+    and one whose depth scatters ±8 mm about its top (samples in the line's band spread as wide as it): tilt 0
+    and flagged, the height still measured."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    depth = _flat_depth(pose, 0.0)
+    box = _paint_bar(depth, (275.0, 275.0), 0.0, 40.0, 12.0)
+    scattered = depth.copy()
+    part = scattered < 790
+    noise = np.random.default_rng(8).uniform(-8.0, 8.0, np.count_nonzero(part))
+    scattered[part] = np.rint(scattered[part] + noise).astype(np.uint16)
+    for seen in (_only_middle(depth, 12.5), scattered):
+        p, = metric_poses(box[None], H_inv, seen, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
+        assert p.tilt_deg == 0.0 and p.tilt_low_confidence
+        assert not p.low_confidence and p.position_mm[2] == pytest.approx(40.0, abs=2.0)
+
+
+def test_a_part_measured_steeper_than_max_tilt_deg_is_never_offered_unless_its_tilt_is_unsure() -> None:
+    """A part leaning 18° beside a flat one, with ``[picking] max_tilt_deg = 15``: the leaning one is left out as
+    too steep. Seen over 25 mm only, its tilt is unsure, published as 0: the rule does not exclude it."""
+    pose = _straight_down()
+    H_inv = np.linalg.inv(_roi_homography(pose))
+    depth = _flat_depth(pose, 0.0)
+    boxes = np.array([_paint_bar(depth, (275.0, 275.0), 0.0, 40.0, 18.0),
+                      _paint_bar(depth, (275.0, 330.0), 0.0, 20.0, 0.0)])
+    rules = PickRules(max_tilt_deg=15.0, check_clearance=False)
+    for seen, offered, rejected in ((depth, [1], {0: Reason.TOO_STEEP}), (_only_middle(depth, 12.5), [0, 1], {})):
+        poses = metric_poses(boxes, H_inv, seen, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
+        picks = select_picks([Candidate(k, 0.9, 1, p) for k, p in enumerate(poses)], rules, depth_mm=seen, K=K,
+                             board_pose=pose)
+        assert (picks.order, picks.rejected) == (offered, rejected)
+    assert _along_yaw(poses[0], 0.0) == 0.0 and poses[0].tilt_low_confidence
+
+
+def test_line_support_counts_the_samples_near_the_line_their_span_and_residual() -> None:
+    """Samples 0, 1, −1 mm off the line h = 10 + 0.1 s at s = 0, 20, 40, and one 9 mm off (out of the band)."""
+    s = np.array([0.0, 20.0, 40.0, 60.0])
+    h = 10.0 + 0.1 * s + np.array([0.0, 1.0, -1.0, 9.0])
+    support = line_support(s, h, 10.0, 0.1)
+    assert (support.samples, support.span_mm) == (3, 40.0)
+    assert support.residual_mm == pytest.approx(math.sqrt(2 / 3))
+    t = DEFAULT_TUNING
+    assert LineSupport(t.min_tilt_samples, t.min_tilt_span_mm, t.max_tilt_residual_mm).tilt_trusted(t)
+    for fewer in (LineSupport(t.min_tilt_samples - 1, 100.0, 0.5), LineSupport(500, t.min_tilt_span_mm - 1, 0.5),
+                  LineSupport(500, 100.0, t.max_tilt_residual_mm + 0.1)):
+        assert not fewer.tilt_trusted(t)
+    assert line_support(s, h, 100.0, 0.0) == LineSupport(0, 0.0, 0.0)
+
+
 def test_a_frame_without_boxes_has_no_poses() -> None:
     pose = _straight_down()
     assert metric_poses(np.zeros((0, 5)), np.linalg.inv(_roi_homography(pose)), _flat_depth(pose, 0.0), K, pose,
@@ -195,6 +307,7 @@ def test_missing_depth_falls_back_to_the_part_height_and_says_so() -> None:
     p, = metric_poses(rbox[None], np.linalg.inv(H), np.zeros((480, 640), np.uint16), K, pose,
                       fallback_height_mm=35.0, part_thickness_mm=0.0)
     assert p.low_confidence and p.valid_depth_share == 0.0
+    assert p.tilt_deg == 0.0 and p.tilt_low_confidence
     assert p.position_mm[2] == 35.0
     assert p.position_mm[:2] == pytest.approx(_seen_at((275.0, 220.0), 35.0), abs=0.1)  # on the ray, at h = 35
 
@@ -207,6 +320,7 @@ def test_paper_method_uses_the_planar_scale_and_the_centre_pixel() -> None:
     p = paper_pose(rbox, np.linalg.inv(H), _flat_depth(pose, 20.0), 2.0, camera_height_mm(pose))
     assert p.position_mm == pytest.approx((300.0, 240.0, 20.0))  # the paper's 2 mm/px
     assert p.yaw_deg == pytest.approx(150.0)
+    assert p.tilt_deg == 0.0 and p.tilt_low_confidence  # one depth pixel says nothing of how the part leans
 
 
 def test_height_fit_follows_a_tilted_part_with_one_end_hidden() -> None:

@@ -4,7 +4,8 @@ Per box: the depth of its strip along the axis (:mod:`daemon.pose.depth_patch`),
 boxes lying on it; the line its top follows (:mod:`daemon.pose.top_line`), which gives its height and tilt; its
 ends in that profile (:mod:`daemon.pose.ends`), which place its middle along the axis. The box centre's ray is
 met at the part's middle, half a thickness below its top, so a part seen obliquely gets no parallax error from
-its own thickness, and each end's ray at that end's own height, so a tilted part's yaw gets none either.
+its own thickness, and each end's ray at that end's own height, so a tilted part's yaw gets none either. A tilt
+the line's support does not bear out (:meth:`daemon.pose.top_line.LineSupport.tilt_trusted`) is published as 0, flagged.
 :func:`boxes_in_roi` maps the poses back into ROI boxes, for the perception cycle to centre its boxes on them.
 """
 
@@ -20,7 +21,7 @@ from daemon.markers import BoardPose
 from daemon.pose import Pose
 from daemon.pose.depth_patch import DepthPatch, depth_patch
 from daemon.pose.ends import middle_offset, pick_point_shift
-from daemon.pose.top_line import fit_height_along_axis, median
+from daemon.pose.top_line import fit_height_along_axis, line_support, median
 from daemon.pose.tuning import DEFAULT_TUNING, PoseTuning
 from daemon.projection import board_points, board_to_roi, box_quads_px, on_height, outlines_px, pixel_rays, roi_to_image
 
@@ -137,6 +138,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
     centre_dir, end_dirs = rays[:1], rays[1:]
     low = bool(np.count_nonzero(keep) < tuning.min_depth_pixels or share < tuning.min_valid_share)
     slope = length = 0.0
+    unsure_tilt = True
     if low:
         h = fallback_height_mm
     else:
@@ -146,6 +148,7 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         axis = _unit_xy(ends[1] - ends[0])
         s = (strip[:, :2] - guess[:2]) @ axis
         h, slope = fit_height_along_axis(s[keep], heights[keep], tuning)
+        unsure_tilt = not line_support(s[keep], heights[keep], h, slope, tuning).tilt_trusted(tuning)
     middle = on_height(origin, centre_dir, h - part_thickness_mm / 2)[0]
     ends = on_height(origin, end_dirs, h - part_thickness_mm / 2)
     if not low:
@@ -171,10 +174,11 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         ends = on_height(origin, end_dirs, h - part_thickness_mm / 2 + slope * along)
     yaw = _yaw_deg(ends[0], ends[1])
     rise = 0.0
-    if slope:  # rising along the axis the depth was fitted on: along the yaw's direction, or against it
+    if slope and not unsure_tilt:  # rising along the axis the depth was fitted on: along the yaw's direction, or not
         y = math.radians(yaw)
         rise = math.copysign(math.degrees(math.atan(slope)), slope * (axis[0] * math.cos(y) + axis[1] * math.sin(y)))
-    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, rise, length)
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, tilt_deg=rise,
+                tilt_low_confidence=unsure_tilt, length_mm=length)
 
 
 def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,

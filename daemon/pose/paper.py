@@ -20,4 +20,4 @@ def paper_pose(rbox: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, mm_per
     d = float(depth_mm[v, u]) if inside else 0.0
     h = camera_height_mm - d if d > 0 else 0.0
     return Pose((float(rbox[0] * mm_per_px), float(rbox[1] * mm_per_px), h), float(-rbox[4]) % 180.0,
-                1.0 if d > 0 else 0.0, d == 0)
+                1.0 if d > 0 else 0.0, d == 0, tilt_low_confidence=True)  # the centre pixel says nothing of tilt

@@ -1,8 +1,12 @@
 """The straight line a part's top follows along its axis, fitted robustly to the depth of its strip: the part's
-height at its middle and its tilt, also where one end is hidden or other parts lie across it.
+height at its middle and its tilt, also where one end is hidden or other parts lie across it; and how well the
+depth supports that line (:func:`line_support`), which says whether its tilt can be trusted.
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -91,3 +95,32 @@ def fit_height_along_axis(s_mm: np.ndarray, h_mm: np.ndarray, tuning: PoseTuning
     if not on.any():
         return med, 0.0
     return _least_squares(s[on], h[on], t) or (median(h[on]), 0.0)
+
+
+@dataclass(frozen=True)
+class LineSupport:
+    """The depth samples a fitted top line stands on: those within ``line_band_mm`` of it."""
+
+    samples: int
+    span_mm: float
+    """How far along the axis they reach, end to end."""
+    residual_mm: float
+    """Their root-mean-square height off the line (0 without samples)."""
+
+    def tilt_trusted(self, tuning: PoseTuning) -> bool:
+        """Whether the line's slope is the part's tilt: enough samples (``min_tilt_samples``) over enough of the
+        axis (``min_tilt_span_mm``), lying close to it (``max_tilt_residual_mm``)."""
+        return (self.samples >= tuning.min_tilt_samples and self.span_mm >= tuning.min_tilt_span_mm
+                and self.residual_mm <= tuning.max_tilt_residual_mm)
+
+
+def line_support(s_mm: np.ndarray, h_mm: np.ndarray, height_mm: float, slope: float,
+                 tuning: PoseTuning = DEFAULT_TUNING) -> LineSupport:
+    """The samples (axis positions ``s_mm``, heights ``h_mm``) that support the line h = height + slope · s."""
+    off = h_mm - height_mm - slope * s_mm
+    on = np.abs(off) <= tuning.line_band_mm
+    n = int(np.count_nonzero(on))
+    if not n:
+        return LineSupport(0, 0.0, 0.0)
+    s_on = s_mm[on]
+    return LineSupport(n, float(s_on.max() - s_on.min()), math.sqrt(float(off[on] @ off[on]) / n))

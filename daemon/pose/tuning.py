@@ -80,6 +80,15 @@ class PoseTuning:
     """How far below the best-supported line a lower one must lie to be taken instead (a tilted part's own line
     keeps against a flatter one crossing it)."""
 
+    # whether the line's slope is the part's tilt (daemon.pose.top_line.LineSupport); if not, the tilt is 0, flagged
+    min_tilt_samples: PositiveInt = 40
+    """A tilt needs at least this many depth samples within ``line_band_mm`` of the part's top line."""
+    min_tilt_span_mm: NonNegative = 30.0
+    """... reaching over at least this much of the part's axis: over a short stretch a slope is mostly noise."""
+    max_tilt_residual_mm: Positive = 1.6
+    """... lying on average (root mean square) no farther off the line than this: samples spread evenly across the
+    band (about 1.7 mm for a 3 mm band) show no surface."""
+
     # the part's ends, its reach and its middle (daemon.pose.ends)
     end_search_mm: Positive = 20.0
     """How far on either side of each box end the part's end is looked for in the depth."""
