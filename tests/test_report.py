@@ -47,6 +47,7 @@ def test_the_table_holds_the_figures_of_the_reports(reports: tuple[Path, Path], 
         f"{pose['position_error_mm']['mean']:.2f} / {pose['position_error_mm']['median']:.2f} / "
         f"{pose['position_error_mm']['max']:.1f}",
         f"{pose['axis_abs_error_mm']['h']:.2f}", f"{pose['orientation_error_deg']['mean']:.2f}",
+        f"{pose['tilt_error_deg']['mean']:.2f} / {pose['tilt_error_deg_leaning']['mean']:.2f}",
         str(pose["swapped_90"]), f"{first['max']:.1f}"]]
     b: dict[str, Any] = json.loads(bench_json.read_text())
     (row,) = _rows(text, "int8 run")
@@ -55,6 +56,18 @@ def test_the_table_holds_the_figures_of_the_reports(reports: tuple[Path, Path], 
     assert row[5:10] == [f"{stages[s]['median']:.2f}" for s in ("markers", "warp", "infer", "decode_nms", "pose")]
     assert row[10] == f"{stages['total']['median']:.2f} / {stages['total']['p95']:.2f}"
     assert row[11] == f"{b['fps']:.1f}"
+
+
+def test_a_report_whose_truth_has_no_tilt_shows_none(reports: tuple[Path, Path], tmp_path: Path) -> None:
+    """An eval of labels without ``tilt_deg`` has no tilt errors: the column says so (–), it does not fail."""
+    e: dict[str, Any] = json.loads(reports[0].read_text())
+    for key in ("tilt_error_deg", "tilt_error_deg_leaning"):
+        e["pose"].pop(key)
+    untilted = tmp_path / "eval.json"
+    untilted.write_text(json.dumps(e))
+    out = tmp_path / "results.md"
+    assert cli_main(["report", "--eval", f"flat={untilted}", "--out", str(out)]) == 0
+    assert _rows(out.read_text(), "flat")[0][7] == "– / –"
 
 
 def test_the_readme_gets_the_accuracy_table_between_its_markers(reports: tuple[Path, Path], tmp_path: Path) -> None:

@@ -22,12 +22,13 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 """The README lines between which ``--readme`` writes the accuracy table."""
 
 PAPER_ROW = ("| paper (Jamzuri et al. 2023, published) | – | – | 0.740 / 0.586 / 0.571 / – | 13.36 / – / 158.86 | "
-             "10.80 | 0.75 | – | – |")
+             "10.80 | 0.75 | – | – | – |")
 """The reference paper's Tables 2–3: AP at ArIoU 0.1 / 0.5 / 0.7; mean and max position, height, orientation error."""
 
 ACCURACY_HEADER = ("| set | frames | pens | AP11 @ ArIoU 0.1 / 0.5 / 0.7 / 0.9 | position mean / median / max (mm) | "
-                   "height mean (mm) | yaw mean (°) | 90° swaps | first pick, max from a pen (mm) |\n"
-                   "|---|---|---|---|---|---|---|---|---|\n")
+                   "height mean (mm) | yaw mean (°) | tilt mean, all / leaning (°) | 90° swaps | "
+                   "first pick, max from a pen (mm) |\n"
+                   "|---|---|---|---|---|---|---|---|---|---|\n")
 
 
 class ReportError(Exception):
@@ -69,9 +70,11 @@ def accuracy_row(label: str, report: dict[str, Any], source: Path) -> str:
     ap = " / ".join(cell(get("ap11", t)) for t in ("0.1", "0.5", "0.7", "0.9"))
     pos = " / ".join(cell(get("pose", "position_error_mm", s), d) for s, d in (("mean", 2), ("median", 2), ("max", 1)))
     first = ((report.get("picks") or {}).get("first") or {}).get("position_error_mm") or {}
+    tilt = " / ".join(cell((get("pose").get(k) or {}).get("mean"), 2)
+                      for k in ("tilt_error_deg", "tilt_error_deg_leaning"))  # – where the truth has no tilt
     return (f"| {label} | {get('frames')} | {get('objects') - get('difficult')} | {ap} | {pos} | "
             f"{cell(get('pose', 'axis_abs_error_mm', 'h'), 2)} | "
-            f"{cell(get('pose', 'orientation_error_deg', 'mean'), 2)} | {get('pose', 'swapped_90')} | "
+            f"{cell(get('pose', 'orientation_error_deg', 'mean'), 2)} | {tilt} | {get('pose', 'swapped_90')} | "
             f"{cell(first.get('max'), 1)} |")
 
 
