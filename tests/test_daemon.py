@@ -141,6 +141,9 @@ def test_every_target_carries_its_tilt_in_the_api_and_on_modbus(daemon_run: dict
     targets = daemon_run["targets"]
     assert targets and all({"tilt_deg", "tilt_low_confidence"} <= t.keys() for t in targets), targets
     assert all(isinstance(t["tilt_deg"], float) and -90 < t["tilt_deg"] < 90 for t in targets)
+    assert all(isinstance(t["tilt_low_confidence"], bool) for t in targets)
+    assert all(t["tilt_deg"] == 0 for t in targets if t["tilt_low_confidence"])  # unsure: 0, not a guess
+    assert any(not t["tilt_low_confidence"] for t in targets)  # the demo's depth bears out most tilts
     r = daemon_run["registers"]
     assert -90 < r["target_tilt"] < 90 and r["target_tilt_low_confidence"] in (0, 1)
 
