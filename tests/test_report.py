@@ -68,7 +68,7 @@ def test_a_report_whose_truth_has_no_tilt_shows_none(reports: tuple[Path, Path],
     untilted.write_text(json.dumps(e))
     out = tmp_path / "results.md"
     assert cli_main(["report", "--eval", f"flat={untilted}", "--out", str(out)]) == 0
-    assert _rows(out.read_text(), "flat")[0][7] == "– / –"
+    assert _rows(out.read_text(), "flat")[0][9] == "– / –"
 
 
 def test_the_readme_gets_the_accuracy_table_between_its_markers(reports: tuple[Path, Path], tmp_path: Path) -> None:
