@@ -60,10 +60,11 @@ families: $(STAMP)
 # The results table (docs/results.md, and its accuracy table in the README): the shipped model, int8 and fp32, on
 # two fresh generated test sets (seeds never used in training) and, when ../shared/real is beside the clone, on the
 # real frame of the paper's cell; the cycle timed with `binpick bench`. The sets are kept under $(DATA)/results.
-# RESULTS_FRAMES=N makes smaller sets for a quick look (the table's frames column says how many).
+# 1000 frames per set: int8 against fp32 on the same 1000 frames is the precision check (int8 AP11 at most 0.01
+# below fp32 at every threshold). RESULTS_FRAMES=N makes smaller sets for a quick look (the frames column says so).
 .PHONY: results
 REAL ?= ../shared/real/paper_scene_1
-RESULTS_FRAMES ?= 500
+RESULTS_FRAMES ?= 1000
 RESULTS := $(DATA)/results
 FP32 := models/binpick-pens.onnx
 HAVE_REAL = $(wildcard $(REAL)/recording.json)

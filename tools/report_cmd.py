@@ -118,7 +118,8 @@ def render(evals: list[tuple[str, dict[str, Any], Path]], benches: list[tuple[st
     text = (f"# Results\n\nMade by `make results`, which generates the sets, runs `binpick eval` and `binpick bench` "
             f"on them and then `{command}`. Do not edit by hand: regenerate.\n\n"
             f"## Accuracy (`binpick eval`)\n\nPens: the non-difficult ones (at least half visible). AP11 cannot "
-            f"exceed 10/11 ≈ 0.909 unless every pen is found at some score (FORMATS.md §3). Position: the pose "
+            f"exceed 10/11 ≈ 0.909 unless every pen is found at some score (FORMATS.md §3); the all-point AP (VOC "
+            f"2010+) charges a pen never found only its share of recall. Position: the pose "
             f"of each detection matched at ArIoU 0.5; first pick: the daemon's default pick rules' first pick per "
             f"frame, measured to the nearest labelled pen.\n\n{table}\n{runs}\n")
     if benches:
