@@ -28,34 +28,28 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
-# Reproduce the shipped model from scratch: generate the data (the paper's cell and every family of the `wide`
-# preset), train (about 45 min on 2 cores), the second stage (about 5), export, evaluate. Colour dropout makes a
-# share of the training images colour-blind, so that parts are found from the height map where colour contrast
-# vanishes (black or grey bins, dim light); the narrow 82 x 9 px prior covers ballpoints (docs/design.md).
-# The validation sets only draw the learning curves: the export takes the last epoch.
+# Reproduce the shipped model from scratch: generate the data, train (about 45 + 10 min on 2 cores, the second stage the 10), export, evaluate.
+# A model for cells where colour contrast can vanish (black or grey bins, dim light) adds `--colour-dropout 0.3`
+# to `binpick train` (docs/train-your-own-parts.md); the shipped model is trained without it.
 DATA ?= data
 model: $(STAMP)
-	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 1500 --seed 1000 --preset paper --workers 2
-	$(BIN)/binpick synth --out $(DATA)/train_wide --frames 3000 --seed 13000 --preset wide --workers 2
+	$(BIN)/binpick synth --out $(DATA)/train_paper --frames 2500 --seed 1000 --preset paper --workers 2
+	$(BIN)/binpick synth --out $(DATA)/train_random --frames 1500 --seed 2000 --preset random --workers 2
 	$(BIN)/binpick synth --out $(DATA)/val_paper --frames 100 --seed 3000 --preset paper --workers 2
-	$(BIN)/binpick synth --out $(DATA)/val_wide --frames 200 --seed 12000 --preset wide --workers 2 \
-	    --exclude bin=black_esd --exclude pens=round_markers
-	$(BIN)/binpick synth --out $(DATA)/test_paper --frames 500 --seed 61000 --preset paper --workers 2
-	$(BIN)/binpick train --data $(DATA)/train_paper $(DATA)/train_wide --val $(DATA)/val_paper $(DATA)/val_wide \
-	    --out runs/shipped --epochs 18 --batch-size 16 --seed 1 --max-minutes 75 --height-channel --quality-focal \
-	    --colour-dropout 0.3 --priors 76x18,82x9 106x25
-	$(BIN)/binpick train-rebox --data $(DATA)/train_paper $(DATA)/train_wide --val $(DATA)/val_paper \
-	    --out runs/shipped_rebox --steps 3000 --seed 1 --colour-dropout 0.3
+	$(BIN)/binpick synth --out $(DATA)/test_paper --frames 200 --seed 7777 --preset paper --workers 2
+	$(BIN)/binpick train --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
+	    --out runs/shipped --epochs 14 --batch-size 16 --seed 1 --max-minutes 55 --height-channel --quality-focal
+	$(BIN)/binpick train-rebox --data $(DATA)/train_paper $(DATA)/train_random --val $(DATA)/val_paper \
+	    --out runs/shipped_rebox --steps 3000 --seed 1
 	$(BIN)/binpick export --checkpoint runs/shipped/last.pt --rebox runs/shipped_rebox/rebox.pt \
 	    --out models/binpick-pens --calib $(DATA)/train_paper --calib-images 128 --name binpick-pens
 	$(BIN)/binpick eval --dataset $(DATA)/test_paper --model models/binpick-pens.int8.onnx \
 	    --json runs/shipped/eval_test.json --plots runs/shipped/plots --update-card
 
 # How the shipped model does on each family of cells (bins, light, pens, cameras, clutter): 21 generated sets of
-# 500 frames, one table (docs/families.md), each set's figures also in the model card. About half an hour on 2
-# cores; the sets are kept under $(DATA)/families.
+# 500 frames, one table (docs/families.md). About half an hour on 2 cores; the sets are kept under $(DATA)/families.
 families: $(STAMP)
-	$(BIN)/binpick families --data $(DATA)/families --table docs/families.md --frames 500 --seed 50000 --update-card
+	$(BIN)/binpick families --data $(DATA)/families --table docs/families.md --frames 500 --seed 50000
 
 # The results table (docs/results.md, and its accuracy table in the README): the shipped model, int8 and fp32, on
 # two fresh generated test sets (seeds never used in training) and, when ../shared/real is beside the clone, on the
