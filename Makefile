@@ -47,9 +47,10 @@ model: $(STAMP)
 	    --json runs/shipped/eval_test.json --plots runs/shipped/plots --update-card
 
 # How the shipped model does on each family of cells (bins, light, pens, cameras, clutter): 21 generated sets of
-# 500 frames, one table (docs/families.md). About half an hour on 2 cores; the sets are kept under $(DATA)/families.
+# 500 frames, one table (docs/families.md), each set's figures also in the model card. About half an hour on 2
+# cores; the sets are kept under $(DATA)/families.
 families: $(STAMP)
-	$(BIN)/binpick families --data $(DATA)/families --table docs/families.md --frames 500 --seed 50000
+	$(BIN)/binpick families --data $(DATA)/families --table docs/families.md --frames 500 --seed 50000 --update-card
 
 # The results table (docs/results.md, and its accuracy table in the README): the shipped model, int8 and fp32, on
 # two fresh generated test sets (seeds never used in training) and, when ../shared/real is beside the clone, on the
