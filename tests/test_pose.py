@@ -287,6 +287,10 @@ def test_a_tilted_pen_is_picked_at_the_middle_of_its_top_and_boxed_where_its_lab
     assert abs(p.length_mm - 2 * pen.half_length) < 2.5  # from its two ends in the depth
     box = boxes_in_roi([p], view.H, scene.camera.K, view.pose, 15.0, 130.0)[0]
     assert np.linalg.norm(box[:2] - label.rbox[:2]) < 0.5 and abs(box[2] - label.rbox[2]) < 1.5
+    # published as unsure (tilt 0), the box is still placed by the slope the depth fit found, as its pose was
+    unsure = replace(p, tilt_deg=0.0, tilt_low_confidence=True)
+    np.testing.assert_array_equal(boxes_in_roi([unsure], view.H, scene.camera.K, view.pose, 15.0, 130.0)[0], box)
+    assert p.fitted_tilt_deg == p.tilt_deg
 
 
 def test_the_pick_point_of_a_tilted_part_lies_towards_its_lower_end() -> None:

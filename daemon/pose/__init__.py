@@ -35,3 +35,6 @@ class Pose:
     """The part's length between its two ends seen in the depth; 0 where they were not both seen."""
     tilt_low_confidence: bool = False
     """True when the depth cannot say how the part leans: ``tilt_deg`` is then 0, not a guess."""
+    fitted_tilt_deg: float = 0.0
+    """The slope the depth fit found, trusted or not (as ``tilt_deg`` where trusted): it places the part's box in
+    the ROI (:func:`daemon.pose.metric.boxes_in_roi`), where the height the fit gave is used too; not published."""

@@ -174,11 +174,11 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
         ends = on_height(origin, end_dirs, h - part_thickness_mm / 2 + slope * along)
     yaw = _yaw_deg(ends[0], ends[1])
     rise = 0.0
-    if slope and not unsure_tilt:  # rising along the axis the depth was fitted on: along the yaw's direction, or not
+    if slope:  # rising along the axis the depth was fitted on: along the yaw's direction, or against it
         y = math.radians(yaw)
         rise = math.copysign(math.degrees(math.atan(slope)), slope * (axis[0] * math.cos(y) + axis[1] * math.sin(y)))
-    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, tilt_deg=rise,
-                tilt_low_confidence=unsure_tilt, length_mm=length)
+    return Pose((float(middle[0]), float(middle[1]), float(h)), yaw, share, low, tilt_deg=0.0 if unsure_tilt else rise,
+                tilt_low_confidence=unsure_tilt, length_mm=length, fitted_tilt_deg=rise)
 
 
 def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,
@@ -193,8 +193,8 @@ def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: Boar
     length is that extent's (0 where no length is given).
     """
     p = np.array([q.position_mm for q in poses], dtype=np.float64).reshape(-1, 3)
-    tilt, yaw, length = np.array([[math.radians(q.tilt_deg), math.radians(q.yaw_deg), q.length_mm or part_length_mm]
-                                  for q in poses]).reshape(-1, 3).T
+    tilt, yaw, length = np.array([[math.radians(q.fitted_tilt_deg), math.radians(q.yaw_deg),
+                                   q.length_mm or part_length_mm] for q in poses]).reshape(-1, 3).T
     along = np.column_stack([np.cos(yaw), np.sin(yaw)])
     half = part_thickness_mm / 2
     axis = np.column_stack([np.cos(tilt)[:, None] * along, -np.sin(tilt)])  # board frame, z into the table
