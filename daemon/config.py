@@ -238,6 +238,13 @@ class Config:
 def load_config(path: str | Path) -> Config:
     """Read and validate a TOML configuration file."""
     path = Path(path)
+    config = from_mapping(Config, read_toml(path), file=path, base_dir=path.parent)
+    _check_board(config.board, path)
+    return config
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """The parsed TOML of ``path``; an unreadable or malformed file raises :class:`ConfigError` naming it."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
@@ -248,9 +255,7 @@ def load_config(path: str | Path) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, "", f"not valid TOML: {e}") from e
-    config = from_mapping(Config, data, file=path, base_dir=path.parent)
-    _check_board(config.board, path)
-    return config
+    return data
 
 
 def load_tagged_json(path: Path, cls: type[T], fmt: str, error: type[Exception], what: str,

@@ -1,7 +1,8 @@
 """Generate synthetic RGB-D bin scenes with ground truth (``binpick synth``), written as a recording.
 
 Frames are ray-cast (camera, board with markers, bin on a wedge, stacked pens), with a stereo depth noise model
-and randomised appearance; ``--preset paper`` resembles the reference cell. ``--family`` and ``--exclude``
+and randomised appearance; ``--preset paper`` resembles the reference cell. ``--part FILE`` (repeatable) fills the
+bins with parts of part specs instead of pens. ``--family`` and ``--exclude``
 choose the families (bins, light, pens, cameras, distractors) a preset draws from.
 """
 
@@ -10,10 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 from daemon.config import ConfigError, load_config
 from tools.cli import int_at_least
 from tools.synth.generate import generate
+from tools.synth.part_spec import load_part_specs
 from tools.synth.presets import FAMILIES, PRESETS, FamilyError, with_families
 
 
@@ -50,6 +53,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "that axis's ranges)")
     parser.add_argument("--exclude", type=_selection, action="append", default=[], metavar="AXIS=NAME[,NAME]",
                         help="never draw these families (repeatable)")
+    parser.add_argument("--part", action="append", default=[], metavar="FILE",
+                        help="fill the bins with parts of this part spec (TOML, docs/your-parts.md) instead of the "
+                             "preset's pens; repeat to mix several in one bin (the preset keeps the cell)")
     parser.add_argument("--workers", type=int_at_least(1), default=1, help="parallel worker processes (default 1)")
     parser.add_argument("--config", help="take the board (markers, dictionary, size) and ROI size from this config")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -71,6 +77,12 @@ def main(args: argparse.Namespace) -> int:
     except FamilyError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.part:
+        try:
+            preset = replace(preset, parts=load_part_specs(args.part))
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     board, roi = None, 300
     if args.config:
         try:

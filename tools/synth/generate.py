@@ -62,6 +62,8 @@ def generate_frame(seed: int, index: int, preset: Preset, board: Board, roi_size
     }
     if families:
         extra["synthetic"]["families"] = families
+    if preset.parts:
+        extra["synthetic"]["parts"] = [spec.name for spec in preset.parts]
     return SyntheticFrame(color, depth, scene.camera.K, objects, extra, scene, r.ids)
 
 

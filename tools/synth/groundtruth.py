@@ -70,5 +70,5 @@ def ground_truth(scene: Scene, r: Render, size_px: int) -> list[GroundTruthObjec
         visible = int(np.count_nonzero(r.ids == PEN_ID0 + i))
         position, yaw, tilt = pen_position(pen)
         objects.append(GroundTruthObject(pen_rbox(scene, pen, H), position, yaw,
-                                         min(1.0, visible / r.silhouette_px[i]), "pen", tilt))
+                                         min(1.0, visible / r.silhouette_px[i]), pen.cls, tilt))
     return objects

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from tools.synth.part_spec import PartSpec
+
 Range = tuple[float, float]
 Color = tuple[float, float, float]
 """Linear BGR reflectance in [0, 1]."""
@@ -119,6 +121,8 @@ class Preset:
     """Flat scraps (labels, paper bits) of random colour on the bin floor."""
     clutter: tuple[int, int] = (0, 0)
     """Non-pen objects in the bin: tape rolls, cable ties, cloths, paper sheets (never ground truth)."""
+    parts: tuple[PartSpec, ...] = ()
+    """Part specs (``binpick synth --part``) whose parts fill the bin instead of ``pens``; each part draws one."""
     families: tuple[tuple[str, tuple[str, ...]], ...] = ()
     """Per axis, the families a frame draws from (see ``FAMILIES``); empty = the fields above as they are."""
 

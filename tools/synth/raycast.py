@@ -1,4 +1,5 @@
-"""Exact ray–surface intersections, vectorised over rays: convex planar polygons and capped elliptic cylinders.
+"""Exact ray–surface intersections, vectorised over rays: convex planar polygons, capped elliptic cylinders, convex
+prisms and balls.
 
 Every function takes one ray origin ``o`` (3,) and directions ``d`` (N, 3) and returns the ray parameter ``t``
 (N,) of the first hit, ``inf`` where the ray misses, with the surface normal (N, 3) facing the ray.
@@ -72,6 +73,10 @@ class EllipticCylinder:
     a: float
     b: float
 
+    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First entry into the solid: (t, world normal, local hit point)."""
+        return intersect_elliptic_cylinder(o, d, self)
+
 
 def intersect_elliptic_cylinder(o: np.ndarray, d: np.ndarray, c: EllipticCylinder
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,3 +137,65 @@ def intersect_tube(o: np.ndarray, d: np.ndarray, c: EllipticCylinder, inner: flo
     t[in_hole] = np.where(wall, far, np.inf)
     n[in_hole] = inward @ c.R.T
     return t, n
+
+
+
+@dataclass(frozen=True)
+class Prism:
+    """A solid right prism in a local frame: x in [x0, x1], its section a convex polygon ``section`` (K, 2) in
+    local (y, z), counter-clockwise. A box, a hexagonal bar, one leg of an L-profile."""
+
+    R: np.ndarray
+    origin: np.ndarray
+    x0: float
+    x1: float
+    section: np.ndarray
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First entry into the solid (t, world normal, local hit point): the slab method over its faces."""
+        ol = (o - self.origin) @ self.R
+        dl = d @ self.R
+        q = np.asarray(self.section, float)
+        edges = np.roll(q, -1, axis=0) - q
+        out = np.stack([edges[:, 1], -edges[:, 0]], axis=1)  # outward edge normals of a CCW polygon
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        normals = np.vstack([[[-1.0, 0, 0], [1.0, 0, 0]], np.c_[np.zeros(len(q)), out]])
+        offsets = np.r_[-self.x0, self.x1, np.einsum("ij,ij->i", out, q)]
+        denom = dl @ normals.T  # (N, F)
+        num = offsets - ol @ normals.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tf = num / denom
+        entering, exiting = denom < -_EPS, denom > _EPS
+        parallel_out = (~entering & ~exiting & (num < 0)).any(axis=1)
+        t_in = np.where(entering, tf, -np.inf)
+        face = np.argmax(t_in, axis=1)
+        t_enter = t_in[np.arange(len(d)), face]
+        t_exit = np.where(exiting, tf, np.inf).min(axis=1)
+        ok = ~parallel_out & (t_enter <= t_exit) & (t_enter > _EPS)
+        t = np.where(ok, t_enter, np.inf)
+        local = ol + dl * np.where(ok, t, 0.0)[:, None]
+        return t, normals[face] @ self.R.T, local
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A solid ball of radius ``r`` at local (x, 0, 0) of a frame (a capsule's rounded end)."""
+
+    R: np.ndarray
+    origin: np.ndarray
+    x: float
+    r: float
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First entry into the ball: (t, world normal, local hit point)."""
+        ol = (o - self.origin) @ self.R - np.array([self.x, 0.0, 0.0])
+        dl = d @ self.R
+        A = np.einsum("ij,ij->i", dl, dl)
+        B = 2.0 * dl @ ol
+        C = ol @ ol - self.r * self.r
+        disc = B * B - 4.0 * A * C
+        with np.errstate(invalid="ignore"):
+            t = (-B - np.sqrt(disc)) / (2.0 * A)
+        t = np.where((disc >= 0) & (t > _EPS), t, np.inf)
+        rel = ol + dl * np.where(np.isfinite(t), t, 0.0)[:, None]
+        return t, (rel / self.r) @ self.R.T, rel + np.array([self.x, 0.0, 0.0])

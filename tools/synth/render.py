@@ -171,7 +171,7 @@ def render(scene: Scene) -> Render:
         normal[sel] = n_p[closer]
         colors = np.array([p.color for p in pen.all_parts()], np.float32)
         albedo[sel] = colors[part_p[closer]]
-        spec[sel] = 0.25
+        spec[sel] = pen.specular
         shin[sel] = 25.0
         pen_local[i] = (sel, loc_p[closer], part_p[closer])
         if clear is not None:
@@ -211,15 +211,18 @@ def _intersect_pen(o: np.ndarray, d: np.ndarray, pen: Pen) -> tuple[np.ndarray, 
     n = np.zeros((len(d), 3))
     loc = np.zeros((len(d), 3))
     part = np.zeros(len(d), np.int32)
-    for k, solid in enumerate(pen.solids()):
-        tk, nk, lk = intersect_elliptic_cylinder(o, d, solid)
-        better = tk < t
-        t[better], n[better], loc[better], part[better] = tk[better], nk[better], lk[better], k
+    for k, solids in enumerate(pen.solids()):
+        for solid in solids:
+            tk, nk, lk = solid.hit(o, d)
+            better = tk < t
+            t[better], n[better], loc[better], part[better] = tk[better], nk[better], lk[better], k
     return t, n, loc, part
 
 
 def _print_text(pen: Pen, sel: np.ndarray, loc: np.ndarray, part: np.ndarray, albedo: np.ndarray) -> None:
     """The pen's printed text on the top of its body, on a label patch when it has one."""
+    if pen.text is None:
+        return
     body = 1
     x0, x1 = pen.text_span
     a = pen.parts[body].a

@@ -8,14 +8,16 @@ rests on the highest support under it (floor or earlier pens), tilting when it l
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import cv2
 import numpy as np
 
 from daemon.board import Board
+from tools.synth.part_spec import ROUND_SHAPES, PartSpec
 from tools.synth.presets import Color, PenKind, Preset
-from tools.synth.raycast import EllipticCylinder, Polygon
+from tools.synth.raycast import EllipticCylinder, Polygon, Prism, Sphere
 
 WIDTH, HEIGHT = 640, 480
 FLOOR_THICKNESS_MM = 4.0
@@ -75,11 +77,20 @@ class Bin:
         return np.concatenate([s.polygon.vertices for s in self.all_surfaces()])
 
 
+Section = Literal["ellipse", "capsule", "box", "hex", "l"]
+"""A section's cross-section: an ellipse a × b (a pen, a flat bar, a cylinder), a round bar with ball ends, a
+rectangle 2a × 2b, a hexagon lying on a face (a = half across corners, b = half across flats), an L of legs ``wall``
+thick (its horizontal leg on the support, its upright leg at −y)."""
+
+_ROUND: frozenset[str] = frozenset({"ellipse", "capsule"})
+
+
 @dataclass(frozen=True)
 class PenPart:
-    """One section of a pen (cap or tip, body, end plug; a clip) as an elliptic cylinder along the pen axis.
+    """One section of a part along its axis (a pen's cap, body, end plug or clip; a bolt's shank or head).
 
-    ``z`` lifts the section's axis above the pen's (a clip lies on top of the cap).
+    ``z`` lifts the section's axis above the part's (a clip lies on top of the cap); ``a``, ``b`` are its half
+    extents across (y) and up (z).
     """
 
     x0: float
@@ -88,51 +99,105 @@ class PenPart:
     b: float
     color: Color
     z: float = 0.0
+    section: Section = "ellipse"
+    wall: float = 0.0
+    """The legs' thickness of an L section."""
+
+    @property
+    def round(self) -> bool:
+        """Whether the top is curved across (an ellipse), rather than flat at ``b``."""
+        return self.section in _ROUND
+
+    def solids(self, R: np.ndarray, origin: np.ndarray) -> list[EllipticCylinder | Prism | Sphere]:
+        """The ray-castable solids of the section, ``origin`` its axis point at x = 0 (world)."""
+        a, b, x0, x1 = self.a, self.b, self.x0, self.x1
+        if self.section == "ellipse":
+            return [EllipticCylinder(R, origin, x0, x1, a, b)]
+        if self.section == "capsule":
+            r = min(a, (x1 - x0) / 2)
+            return [EllipticCylinder(R, origin, x0 + r, x1 - r, a, b), Sphere(R, origin, x0 + r, r),
+                    Sphere(R, origin, x1 - r, r)]
+        return [Prism(R, origin, x0, x1, q) for q in self.polygons()]
+
+    def polygons(self) -> list[np.ndarray]:
+        """The convex pieces (K, 2) of a flat-sided section, counter-clockwise in local (y, z)."""
+        a, b, w = self.a, self.b, self.wall
+        if self.section == "box":
+            return [np.array([[-a, -b], [a, -b], [a, b], [-a, b]])]
+        if self.section == "hex":
+            ang = np.deg2rad(np.arange(0, 360, 60))
+            return [np.stack([a * np.cos(ang), a * np.sin(ang)], axis=1)]
+        return [np.array([[-a, -b], [a, -b], [a, -b + w], [-a, -b + w]]),  # l: horizontal leg, upright leg
+                np.array([[-a, -b + w], [-a + w, -b + w], [-a + w, b], [-a, b]])]
+
+    def top(self, x: float) -> float:
+        """Height of the section's top above its axis on the centre line (y = 0) at ``x``."""
+        if self.section == "capsule":
+            r = min(self.a, (self.x1 - self.x0) / 2)
+            beyond = max(self.x0 + r - x, x - (self.x1 - r), 0.0)
+            return float(np.sqrt(max(r * r - beyond * beyond, 0.0)))
+        return -self.b + self.wall if self.section == "l" else self.b
+
+    def outline(self, n: int) -> list[np.ndarray]:
+        """Local points (with ``z``) whose projected hull covers the section's image."""
+        if self.section in _ROUND:
+            ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+            xs: list[tuple[float, float]] = [(x, 1.0) for x in (self.x0, self.x1)]
+            if self.section == "capsule":  # rings over the ball ends
+                r = min(self.a, (self.x1 - self.x0) / 2)
+                xs = [(x0 + s * r * (1 - np.cos(phi)), np.sin(phi)) for x0, s in ((self.x0 + r, -1), (self.x1 - r, 1))
+                      for phi in np.linspace(0, np.pi / 2, 5)]
+            return [np.stack([np.full(n, x), k * self.a * np.cos(ang), self.z + k * self.b * np.sin(ang)], axis=1)
+                    for x, k in xs]
+        q = np.concatenate(self.polygons())
+        return [np.c_[np.full(len(q), x), q[:, 0], self.z + q[:, 1]] for x in (self.x0, self.x1)]
 
 
 @dataclass(frozen=True)
 class Pen:
-    """A pen: its local frame (x along the axis, y across, z up away from its support) and parts.
+    """A part lying in the bin (a pen, or a part of a spec): its local frame (x along the axis, y across, z up
+    away from its support) and sections.
 
-    ``parts`` are the coaxial sections in order along x, the body always second; ``clip`` is an optional extra.
+    A pen's ``parts`` are the coaxial sections in order along x, the body always second, with its printed
+    ``text``; ``clip`` is an optional extra. A part of a spec has its body and its optional cap, no text.
     """
 
     R: np.ndarray
     centre: np.ndarray
     parts: list[PenPart]
-    text: np.ndarray
+    text: np.ndarray | None = None
     """Greyscale label printed on the body's top (values 0..1, 1 = ink)."""
-    text_span: tuple[float, float]
-    text_color: Color
+    text_span: tuple[float, float] = (0.0, 0.0)
+    text_color: Color = (0.0, 0.0, 0.0)
     clip: PenPart | None = None
     label_color: Color | None = None
     """The colour of a label patch under the text, or None (text printed on the body)."""
+    cls: str = "pen"
+    """The class written to the labels."""
+    grasp_x: float = 0.0
+    """Where along the axis the gripper takes the part."""
+    specular: float = 0.25
 
     def all_parts(self) -> list[PenPart]:
         return [*self.parts, self.clip] if self.clip else list(self.parts)
 
-    def solids(self) -> list[EllipticCylinder]:
-        return [EllipticCylinder(self.R, self.centre + self.R[:, 2] * p.z, p.x0, p.x1, p.a, p.b)
-                for p in self.all_parts()]
+    def solids(self) -> list[list[EllipticCylinder | Prism | Sphere]]:
+        """Per section (``all_parts`` order), its ray-castable solids."""
+        return [p.solids(self.R, self.centre + self.R[:, 2] * p.z) for p in self.all_parts()]
 
     @property
     def half_length(self) -> float:
-        return max(abs(p.x0) for p in self.parts)
+        return max(max(abs(p.x0), abs(p.x1)) for p in self.parts)
 
     def top_centre(self) -> np.ndarray:
-        """The pick point: top surface at mid-length (world)."""
-        b = next(p.b for p in self.parts if p.x0 <= 0.0 <= p.x1)
-        return self.centre + self.R[:, 2] * b
+        """The pick point: the top surface at the grasp point along the axis (world)."""
+        x = self.grasp_x
+        p = next(p for p in self.parts if p.x0 <= x <= p.x1)
+        return self.centre + self.R[:, 0] * x + self.R[:, 2] * (p.z + p.top(x))
 
     def outline_points(self, n: int = 24) -> np.ndarray:
-        """Points on the rims of every part's end ellipses: their projected hull is the silhouette."""
-        ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        pts = []
-        for p in self.all_parts():
-            for x in (p.x0, p.x1):
-                local = np.stack([np.full(n, x), p.a * np.cos(ang), p.z + p.b * np.sin(ang)], axis=1)
-                pts.append(self.centre + local @ self.R.T)
-        return np.concatenate(pts)
+        """Points on the rims of every section's ends: their projected hull is the silhouette."""
+        return np.concatenate([self.centre + local @ self.R.T for p in self.all_parts() for local in p.outline(n)])
 
 
 @dataclass(frozen=True)
@@ -342,6 +407,54 @@ def _pen_parts(rng: np.random.Generator, aux: np.random.Generator, kind: PenKind
     return parts, body, clip
 
 
+_SECTIONS: dict[str, Section] = {"flat_bar": "ellipse", "cylinder": "ellipse", "capsule": "capsule", "box": "box",
+                                  "hex_prism": "hex", "l_profile": "l"}
+
+
+@dataclass(frozen=True)
+class DrawnPart:
+    """One part drawn from a spec: its sections along x (body and optional cap), grasp point and material."""
+
+    sections: list[PenPart]
+    grasp_x: float
+    specular: float
+
+
+def _section(spec_shape: str, x0: float, x1: float, width: float, thickness: float, color: Color, wall: float
+             ) -> PenPart:
+    section = _SECTIONS[spec_shape]
+    if section == "hex":  # lying on a face: half across corners wide, half across flats high
+        return PenPart(x0, x1, width / np.sqrt(3.0), width / 2, color, section=section)
+    height = width if spec_shape in ROUND_SHAPES else thickness
+    return PenPart(x0, x1, width / 2, height / 2, color, section=section, wall=wall)
+
+
+def draw_part(rng: np.random.Generator, spec: PartSpec) -> DrawnPart:
+    """Draw one part of ``spec``: sizes, colours and material, the cap at a random end, centred on the whole part."""
+    length = _uniform(rng, spec.length_mm)
+    width = _uniform(rng, spec.width_mm)
+    thickness = _uniform(rng, spec.thickness_mm) if spec.thickness_mm else width
+    wall = _uniform(rng, spec.wall_mm) if spec.wall_mm else min(width, thickness) / 8
+    color = spec.colors[int(rng.integers(len(spec.colors)))]
+    specular = _uniform(rng, spec.specular)
+    cap = spec.cap
+    cap_len = _uniform(rng, cap.length_mm) if cap else 0.0
+    h = (length + cap_len) / 2
+    sections = [_section(spec.shape, -h + cap_len, h, width, thickness, color, wall)]
+    if cap:
+        cap_w = _uniform(rng, cap.width_mm)
+        cap_t = _uniform(rng, cap.thickness_mm) if cap.thickness_mm else thickness * cap_w / width
+        colors = cap.colors or spec.colors
+        cap_wall = wall * min(cap_w, cap_t) / min(width, thickness)
+        sections.insert(0, _section(spec.shape, -h, -h + cap_len, cap_w, cap_t,
+                                    colors[int(rng.integers(len(colors)))], cap_wall))
+    grasp = -spec.grasp.offset_mm  # toward the cap, which is at −x
+    if rng.random() < 0.5:  # the cap at the other end
+        sections = [replace(p, x0=-p.x1, x1=-p.x0) for p in reversed(sections)]
+        grasp = -grasp
+    return DrawnPart(sections, grasp, specular)
+
+
 class _HeightField:
     """Top height above the bin floor on a grid over the floor rectangle (bin u, v coordinates)."""
 
@@ -388,13 +501,56 @@ def _drop_pen(hf: _HeightField, parts: list[PenPart], centre_uv: np.ndarray, yaw
     if abs(slope) > np.tan(np.deg2rad(22)):
         return None
     centre_h = q0 - slope * t0
-    top = (centre_h + slope * t)[:, None] + b[:, None] * np.sqrt(np.clip(1 - s[None, :] ** 2, 0, 1))
+    round_ = np.array([p.round for p in parts])[part_of]
+    across = np.where(round_[:, None], np.sqrt(np.clip(1 - s[None, :] ** 2, 0, 1)), 1.0)
+    top = (centre_h + slope * t)[:, None] + b[:, None] * across
     if clip is not None:  # the clip raises the top where it lies
         on = ((t >= clip.x0) & (t <= clip.x1))[:, None] & (np.abs(s[None, :] * a[:, None]) <= clip.a)
         top = np.where(on, (centre_h + slope * t)[:, None] + clip.z + clip.b, top)
     iv, iu = hf.cells(uv)
     np.maximum.at(hf.h, (iv, iu), top.astype(np.float32))
     return float(centre_h), float(slope)
+
+
+def _place(rng: np.random.Generator, preset: Preset, b: Bin, hf: _HeightField,
+           placed: list[tuple[np.ndarray, float, float]], parts: list[PenPart], clip: PenPart | None = None
+           ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Drop one part (its sections along x) into the bin: random, or next to / across an earlier one, resting on
+    what lies there; its world rotation and centre, or None after 40 tries. ``placed`` and ``hf`` take it in."""
+    half_len = parts[-1].x1
+    a_max = max(p.a for p in parts)
+    for _attempt in range(40):
+        if placed and rng.random() < preset.neighbour_share:
+            c0, yaw0, w0 = placed[rng.integers(len(placed))]
+            if rng.random() < 0.5:  # alongside, touching or nearly
+                yaw = yaw0 + rng.normal(0, np.deg2rad(8))
+                side = rng.choice([-1.0, 1.0]) * (w0 + a_max + rng.uniform(0.0, 3.0))
+                along = rng.uniform(-0.6, 0.6) * half_len
+                centre = c0 + side * np.array([-np.sin(yaw0), np.cos(yaw0)]) + along * np.array(
+                    [np.cos(yaw0), np.sin(yaw0)])
+            else:  # across
+                yaw = yaw0 + rng.uniform(np.deg2rad(25), np.deg2rad(155))
+                centre = c0 + rng.uniform(-0.5, 0.5, 2) * half_len
+        else:
+            yaw = rng.uniform(0, np.pi)
+            centre = rng.uniform(-1, 1, 2) * np.array(b.floor_half)
+        d = np.array([np.cos(yaw), np.sin(yaw)])
+        n = np.array([-d[1], d[0]])
+        corners = centre + np.array([[sx * half_len, sy * a_max] for sx in (-1, 1) for sy in (-1, 1)]) @ np.stack(
+            [d, n])
+        if np.any(np.abs(corners) > np.array(b.floor_half) - 2.0):
+            continue
+        rest = _drop_pen(hf, parts, centre, yaw, clip)
+        if rest is None:
+            continue
+        h, slope = rest
+        axis_local = np.array([np.cos(yaw), np.sin(yaw), slope]) / np.hypot(1.0, slope)
+        across_local = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+        up_local = np.cross(axis_local, across_local)
+        placed.append((centre, yaw, a_max))
+        return b.frame @ np.stack([axis_local, across_local, up_local], axis=1), b.floor_origin + b.frame @ np.array(
+            [centre[0], centre[1], h])
+    return None
 
 
 def sample_pens(rng: np.random.Generator, preset: Preset, b: Bin, aux: np.random.Generator | None = None,
@@ -411,50 +567,35 @@ def sample_pens(rng: np.random.Generator, preset: Preset, b: Bin, aux: np.random
     for _ in range(count):
         kind = preset.pens[int(aux.integers(len(preset.pens)))]
         parts, body, clip = _pen_parts(rng, aux, kind)
-        half_len = parts[-1].x1
-        a_max = max(p.a for p in parts)
-        for _attempt in range(40):
-            if placed and rng.random() < preset.neighbour_share:
-                c0, yaw0, w0 = placed[rng.integers(len(placed))]
-                if rng.random() < 0.5:  # alongside, touching or nearly
-                    yaw = yaw0 + rng.normal(0, np.deg2rad(8))
-                    side = rng.choice([-1.0, 1.0]) * (w0 + a_max + rng.uniform(0.0, 3.0))
-                    along = rng.uniform(-0.6, 0.6) * half_len
-                    centre = c0 + side * np.array([-np.sin(yaw0), np.cos(yaw0)]) + along * np.array(
-                        [np.cos(yaw0), np.sin(yaw0)])
-                else:  # across
-                    yaw = yaw0 + rng.uniform(np.deg2rad(25), np.deg2rad(155))
-                    centre = c0 + rng.uniform(-0.5, 0.5, 2) * half_len
-            else:
-                yaw = rng.uniform(0, np.pi)
-                centre = rng.uniform(-1, 1, 2) * np.array(b.floor_half)
-            d = np.array([np.cos(yaw), np.sin(yaw)])
-            n = np.array([-d[1], d[0]])
-            corners = centre + np.array([[sx * half_len, sy * a_max] for sx in (-1, 1) for sy in (-1, 1)]) @ np.stack(
-                [d, n])
-            if np.any(np.abs(corners) > np.array(b.floor_half) - 2.0):
-                continue
-            rest = _drop_pen(hf, parts, centre, yaw, clip)
-            if rest is None:
-                continue
-            h, slope = rest
-            axis_local = np.array([np.cos(yaw), np.sin(yaw), slope]) / np.hypot(1.0, slope)
-            across_local = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-            up_local = np.cross(axis_local, across_local)
-            R = b.frame @ np.stack([axis_local, across_local, up_local], axis=1)
-            centre_w = b.floor_origin + b.frame @ np.array([centre[0], centre[1], h])
-            text = _text_texture(rng)
-            body_part = parts[1]
-            span_len = body_part.x1 - body_part.x0
-            span = (body_part.x0 + 0.1 * span_len, body_part.x1 - 0.15 * span_len)
-            label: Color | None = None
-            if aux.random() < kind.label_share:
-                label = tuple(float(v) for v in aux.uniform(0.7, 0.9) * np.ones(3) + aux.uniform(-0.05, 0.05, 3))
-            ink: Color = (0.85, 0.85, 0.85) if np.mean(label or body) < 0.3 else (0.03, 0.03, 0.03)
-            pens.append(Pen(R, centre_w, parts, text, span, ink, clip, label))
-            placed.append((centre, yaw, a_max))
-            break
+        pose = _place(rng, preset, b, hf, placed, parts, clip)
+        if pose is None:
+            continue
+        R, centre_w = pose
+        text = _text_texture(rng)
+        body_part = parts[1]
+        span_len = body_part.x1 - body_part.x0
+        span = (body_part.x0 + 0.1 * span_len, body_part.x1 - 0.15 * span_len)
+        label: Color | None = None
+        if aux.random() < kind.label_share:
+            label = tuple(float(v) for v in aux.uniform(0.7, 0.9) * np.ones(3) + aux.uniform(-0.05, 0.05, 3))
+        ink: Color = (0.85, 0.85, 0.85) if np.mean(label or body) < 0.3 else (0.03, 0.03, 0.03)
+        pens.append(Pen(R, centre_w, parts, text, span, ink, clip, label))
     return pens
+
+
+def sample_spec_parts(rng: np.random.Generator, preset: Preset, b: Bin, hf: _HeightField) -> list[Pen]:
+    """Drop parts of ``preset.parts`` (part specs) into the bin, each drawing its spec, as pens are dropped."""
+    count = int(rng.integers(preset.pen_count[0], preset.pen_count[1] + 1))
+    out: list[Pen] = []
+    placed: list[tuple[np.ndarray, float, float]] = []
+    for _ in range(count):
+        spec = preset.parts[int(rng.integers(len(preset.parts)))]
+        drawn = draw_part(rng, spec)
+        pose = _place(rng, preset, b, hf, placed, drawn.sections)
+        if pose is not None:
+            out.append(Pen(pose[0], pose[1], drawn.sections, cls=spec.cls, grasp_x=drawn.grasp_x,
+                           specular=drawn.specular))
+    return out
 
 
 def sample_distractors(rng: np.random.Generator, preset: Preset, b: Bin) -> list[Surface]:
@@ -548,13 +689,16 @@ def sample_scene(rng: np.random.Generator, preset: Preset, board: Board) -> Scen
         object_h = float(rng.choice(preset.object_heights_mm))
     else:
         object_h = _uniform(rng, (min(preset.object_heights_mm), max(preset.object_heights_mm)))
-    pen_thickness = float(np.mean([np.mean(k.thickness_mm if k.shape == "flat_bar" else k.width_mm)
-                                   for k in preset.pens])) + 1.5
+    if preset.parts:
+        pen_thickness = float(np.mean([spec.mean_height_mm for spec in preset.parts])) + 1.5
+    else:
+        pen_thickness = float(np.mean([np.mean(k.thickness_mm if k.shape == "flat_bar" else k.width_mm)
+                                       for k in preset.pens])) + 1.5
     floor_h = max(FLOOR_THICKNESS_MM, object_h - pen_thickness)
     b = sample_bin(rng, preset, board, camera, floor_h, aux)
     hf = _HeightField(b.floor_half)
     clutter_surfaces, clutter = sample_clutter(aux, preset, b, hf)
-    pens = sample_pens(rng, preset, b, aux, hf)
+    pens = sample_spec_parts(rng, preset, b, hf) if preset.parts else sample_pens(rng, preset, b, aux, hf)
     distractors = sample_distractors(rng, preset, b) + clutter_surfaces
     centre = board.roi_centres_mm().mean(axis=0)
     phi = rng.uniform(0, 2 * np.pi)
