@@ -10,12 +10,13 @@ from __future__ import annotations
 import re
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from daemon.config import ConfigError, from_mapping, read_toml
 from daemon.constraints import Between, FieldError, Positive
 
 Shape = Literal["flat_bar", "cylinder", "capsule", "box", "hex_prism", "l_profile"]
+SHAPES: tuple[str, ...] = get_args(Shape)
 ROUND_SHAPES = frozenset({"cylinder", "capsule", "hex_prism"})
 """Shapes whose section is set by ``width_mm`` alone (a diameter, or the hexagon's width across flats)."""
 

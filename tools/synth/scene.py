@@ -102,6 +102,8 @@ class PenPart:
     section: Section = "ellipse"
     wall: float = 0.0
     """The legs' thickness of an L section."""
+    rounded: tuple[bool, bool] = (True, True)
+    """Which ends (at x0, at x1) of a capsule section are balls: a capsule part's outer ends, not the cap's joint."""
 
     @property
     def round(self) -> bool:
@@ -114,9 +116,8 @@ class PenPart:
         if self.section == "ellipse":
             return [EllipticCylinder(R, origin, x0, x1, a, b)]
         if self.section == "capsule":
-            r = min(a, (x1 - x0) / 2)
-            return [EllipticCylinder(R, origin, x0 + r, x1 - r, a, b), Sphere(R, origin, x0 + r, r),
-                    Sphere(R, origin, x1 - r, r)]
+            (c0, c1), r = self.straight, self.ball
+            return [EllipticCylinder(R, origin, c0, c1, a, b), *[Sphere(R, origin, c, r) for c, _ in self.balls()]]
         return [Prism(R, origin, x0, x1, q) for q in self.polygons()]
 
     def polygons(self) -> list[np.ndarray]:
@@ -130,25 +131,42 @@ class PenPart:
         return [np.array([[-a, -b], [a, -b], [a, -b + w], [-a, -b + w]]),  # l: horizontal leg, upright leg
                 np.array([[-a, -b + w], [-a + w, -b + w], [-a + w, b], [-a, b]])]
 
+    @property
+    def ball(self) -> float:
+        """A capsule's end radius: its own, or less when the section is too short for its balls."""
+        return min(self.a, (self.x1 - self.x0) / max(sum(self.rounded), 1))
+
+    @property
+    def straight(self) -> tuple[float, float]:
+        """The x range of a capsule section's cylinder, between its balls."""
+        r = self.ball
+        return self.x0 + r * self.rounded[0], self.x1 - r * self.rounded[1]
+
+    def balls(self) -> list[tuple[float, float]]:
+        """A capsule section's balls: (centre x, −1 or +1 the way it faces)."""
+        c0, c1 = self.straight
+        return [(c, side) for c, side, on in ((c0, -1.0, self.rounded[0]), (c1, 1.0, self.rounded[1])) if on]
+
     def top(self, x: float) -> float:
         """Height of the section's top above its axis on the centre line (y = 0) at ``x``."""
         if self.section == "capsule":
-            r = min(self.a, (self.x1 - self.x0) / 2)
-            beyond = max(self.x0 + r - x, x - (self.x1 - r), 0.0)
-            return float(np.sqrt(max(r * r - beyond * beyond, 0.0)))
+            c0, c1 = self.straight
+            beyond = max(c0 - x, x - c1, 0.0)
+            r = self.ball
+            return self.b if beyond == 0.0 else float(np.sqrt(max(r * r - beyond * beyond, 0.0)))
         return -self.b + self.wall if self.section == "l" else self.b
 
     def outline(self, n: int) -> list[np.ndarray]:
         """Local points (with ``z``) whose projected hull covers the section's image."""
         if self.section in _ROUND:
             ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-            xs: list[tuple[float, float]] = [(x, 1.0) for x in (self.x0, self.x1)]
-            if self.section == "capsule":  # rings over the ball ends
-                r = min(self.a, (self.x1 - self.x0) / 2)
-                xs = [(x0 + s * r * (1 - np.cos(phi)), np.sin(phi)) for x0, s in ((self.x0 + r, -1), (self.x1 - r, 1))
-                      for phi in np.linspace(0, np.pi / 2, 5)]
-            return [np.stack([np.full(n, x), k * self.a * np.cos(ang), self.z + k * self.b * np.sin(ang)], axis=1)
-                    for x, k in xs]
+            rims: list[tuple[float, float, float]] = [(x, self.a, self.b) for x in (self.x0, self.x1)]
+            if self.section == "capsule":  # the rims, and rings over the balls widened to enclose them
+                r, grow = self.ball, 1.0 / np.cos(np.pi / 16)
+                rims = [(x, self.a, self.b) for x in self.straight] + [
+                    (c + side * r * np.cos(phi) * grow, r * np.sin(phi) * grow, r * np.sin(phi) * grow)
+                    for c, side in self.balls() for phi in np.linspace(0, np.pi / 2, 5)[:-1]]
+            return [np.stack([np.full(n, x), a * np.cos(ang), self.z + b * np.sin(ang)], axis=1) for x, a, b in rims]
         q = np.concatenate(self.polygons())
         return [np.c_[np.full(len(q), x), q[:, 0], self.z + q[:, 1]] for x in (self.x0, self.x1)]
 
@@ -420,13 +438,14 @@ class DrawnPart:
     specular: float
 
 
-def _section(spec_shape: str, x0: float, x1: float, width: float, thickness: float, color: Color, wall: float
-             ) -> PenPart:
+def _section(spec_shape: str, x0: float, x1: float, width: float, thickness: float, color: Color, wall: float,
+             rounded: tuple[bool, bool]) -> PenPart:
+    """One section of a spec's part; ``rounded``: its outer ends, which a capsule rounds."""
     section = _SECTIONS[spec_shape]
     if section == "hex":  # lying on a face: half across corners wide, half across flats high
         return PenPart(x0, x1, width / np.sqrt(3.0), width / 2, color, section=section)
     height = width if spec_shape in ROUND_SHAPES else thickness
-    return PenPart(x0, x1, width / 2, height / 2, color, section=section, wall=wall)
+    return PenPart(x0, x1, width / 2, height / 2, color, section=section, wall=wall, rounded=rounded)
 
 
 def draw_part(rng: np.random.Generator, spec: PartSpec) -> DrawnPart:
@@ -440,17 +459,17 @@ def draw_part(rng: np.random.Generator, spec: PartSpec) -> DrawnPart:
     cap = spec.cap
     cap_len = _uniform(rng, cap.length_mm) if cap else 0.0
     h = (length + cap_len) / 2
-    sections = [_section(spec.shape, -h + cap_len, h, width, thickness, color, wall)]
+    sections = [_section(spec.shape, -h + cap_len, h, width, thickness, color, wall, (not cap, True))]
     if cap:
         cap_w = _uniform(rng, cap.width_mm)
         cap_t = _uniform(rng, cap.thickness_mm) if cap.thickness_mm else thickness * cap_w / width
         colors = cap.colors or spec.colors
         cap_wall = wall * min(cap_w, cap_t) / min(width, thickness)
         sections.insert(0, _section(spec.shape, -h, -h + cap_len, cap_w, cap_t,
-                                    colors[int(rng.integers(len(colors)))], cap_wall))
+                                    colors[int(rng.integers(len(colors)))], cap_wall, (True, False)))
     grasp = -spec.grasp.offset_mm  # toward the cap, which is at −x
     if rng.random() < 0.5:  # the cap at the other end
-        sections = [replace(p, x0=-p.x1, x1=-p.x0) for p in reversed(sections)]
+        sections = [replace(p, x0=-p.x1, x1=-p.x0, rounded=p.rounded[::-1]) for p in reversed(sections)]
         grasp = -grasp
     return DrawnPart(sections, grasp, specular)
 

@@ -1,0 +1,141 @@
+"""``binpick synth --part``: every shape of a part spec renders, and its labels fit what was drawn.
+
+Each check generates 1 to 3 small frames (about 0.2 s each).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from daemon.board import Board
+from daemon.recording import Recording
+from tools.cli import main as cli
+from tools.synth.generate import SyntheticFrame, generate_frame
+from tools.synth.groundtruth import pen_rbox, true_roi_homography
+from tools.synth.part_spec import SHAPES, PartSpec, load_part_spec
+from tools.synth.presets import PRESETS
+from tools.synth.render import PEN_ID0, _intersect_pen
+from tools.synth.scene import Pen
+
+ROOT = Path(__file__).resolve().parents[1]
+PARTS = ROOT / "config" / "parts"
+
+
+def _shape_spec(tmp_path: Path, shape: str) -> Path:
+    """A spec of ``shape`` with a cap, sized like a small tool handle."""
+    flat = "" if shape in ("cylinder", "capsule", "hex_prism") else "thickness_mm = [10.0, 12.0]\n"
+    path = tmp_path / f"{shape}.toml"
+    path.write_text(f'[part]\nname = "{shape.replace("_", "-")}"\nclass = "{shape}-part"\nshape = "{shape}"\n'
+                    f"length_mm = [60.0, 70.0]\nwidth_mm = [16.0, 20.0]\n{flat}"
+                    "colors = [[0.1, 0.6, 0.2], [0.7, 0.2, 0.1]]\n"
+                    "[part.cap]\nlength_mm = [10.0, 14.0]\nwidth_mm = [20.0, 24.0]\ncolors = [[0.8, 0.8, 0.8]]\n"
+                    "[part.grasp]\noffset_mm = -8.0\n")
+    return path
+
+
+def _frame(specs: list[PartSpec], seed: int, count: int = 4) -> SyntheticFrame:
+    preset = replace(PRESETS["paper"], parts=tuple(specs), pen_count=(count, count))
+    return generate_frame(seed, 0, preset, Board())
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_each_shape_renders_and_the_recording_checks(shape: str, tmp_path: Path) -> None:
+    out = tmp_path / "set"
+    spec = _shape_spec(tmp_path, shape)
+    assert cli(["synth", "--out", str(out), "--frames", "1", "--seed", "3", "--quiet", "--part", str(spec)]) == 0
+    assert cli(["dataset", "check", str(out)]) == 0
+    objects = Recording(out).read(0).objects
+    assert objects and {o.class_name for o in objects} == {f"{shape}-part"}
+    assert all(o.tilt_deg is not None for o in objects)
+
+
+def test_a_mixed_bin_labels_each_part_with_its_class(tmp_path: Path) -> None:
+    out = tmp_path / "mixed"
+    argv = ["synth", "--out", str(out), "--frames", "2", "--seed", "5", "--quiet"]
+    for name in ("pens", "aa-cell", "m8x40-hex-bolt"):
+        argv += ["--part", str(PARTS / f"{name}.toml")]
+    assert cli(argv) == 0
+    assert cli(["dataset", "check", str(out)]) == 0
+    rec = Recording(out)
+    classes = {o.class_name for frame in rec for o in frame.objects}
+    assert len(classes) >= 2 and classes <= {"pen", "battery", "bolt"}
+    assert rec.read_meta(0)["synthetic"]["parts"] == ["pens", "aa-cell", "m8x40-hex-bolt"]
+
+
+def _mask_extent_roi(f: SyntheticFrame, i: int, H: np.ndarray, rbox: tuple[float, ...]) -> tuple[float, float]:
+    """Length and width in ROI px of the pixels drawn for part ``i``, along the axes of ``rbox``."""
+    yy, xx = np.nonzero(f.ids == PEN_ID0 + i)
+    roi = cv2.perspectiveTransform(np.c_[xx, yy].astype(np.float64)[None], H)[0]
+    a = np.deg2rad(rbox[4])
+    d = np.array([np.cos(a), -np.sin(a)])  # counter-clockwise on screen: y down
+    n = np.array([-d[1], d[0]])
+    pixel = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))  # one image pixel in ROI px, near the centre
+    return float(np.ptp(roi @ d)) + pixel, float(np.ptp(roi @ n)) + pixel
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_the_labelled_box_fits_the_drawn_part(shape: str, tmp_path: Path) -> None:
+    """The rbox of a part nothing covers is the extent of its drawn pixels, within 1.5 ROI px.
+
+    The drawn extent is quantised to whole image pixels (a pixel is drawn when its centre's ray hits): up to one
+    pixel is lost or gained across the two ends, and one image pixel is about 1.1 ROI px here.
+    """
+    spec = load_part_spec(_shape_spec(tmp_path, shape))
+    f = _frame([spec], seed=11, count=3)
+    H = true_roi_homography(f.scene, 300)
+    checked = 0
+    for i, pen in enumerate(f.scene.pens):
+        box = pen_rbox(f.scene, pen, H)
+        label = min(f.objects, key=lambda o: np.hypot(o.rbox[0] - box[0], o.rbox[1] - box[1]))
+        assert label.rbox == pytest.approx(box, abs=1e-3)
+        if label.visible_fraction < 1.0:
+            continue
+        length, width = _mask_extent_roi(f, i, H, box)
+        assert abs(length - box[2]) <= 1.5 and abs(width - box[3]) <= 1.5, (shape, length, width, box)
+        body, cap = max(pen.parts, key=lambda p: p.x1 - p.x0), min(pen.parts, key=lambda p: p.x1 - p.x0)
+        assert spec.length_mm[0] <= body.x1 - body.x0 <= spec.length_mm[1]
+        assert spec.cap.length_mm[0] <= cap.x1 - cap.x0 <= spec.cap.length_mm[1]
+        checked += 1
+    assert checked >= 1
+
+
+def _grasp_checks(f: SyntheticFrame, pen: Pen, offset_mm: float) -> None:
+    top = pen.top_centre()
+    cam = f.scene.camera
+    t, _, _, _ = _intersect_pen(cam.C, (top - cam.C)[None], pen)
+    assert t[0] == pytest.approx(1.0, abs=1e-6)  # the camera's ray meets this part first at the grasp point
+    down = -pen.R[:, 2]
+    t_down, _, _, _ = _intersect_pen(top - 50.0 * down, down[None], pen)
+    assert t_down[0] == pytest.approx(50.0, abs=1e-6)  # nothing of the part above it: it is its top
+    cap = min(pen.parts, key=lambda p: p.x1 - p.x0)
+    cap_end = cap.x0 if cap.x0 < 0 else cap.x1
+    along = float((top - pen.centre) @ pen.R[:, 0])
+    assert abs(along) == pytest.approx(abs(offset_mm), abs=1e-9)
+    assert np.sign(along) == np.sign(cap_end) * np.sign(offset_mm)  # positive offsets go toward the cap
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_the_grasp_point_is_on_the_part_top_at_its_offset(shape: str, tmp_path: Path) -> None:
+    spec = load_part_spec(_shape_spec(tmp_path, shape))
+    f = _frame([spec], seed=2, count=2)
+    assert f.scene.pens
+    for pen in f.scene.pens:
+        _grasp_checks(f, pen, spec.grasp.offset_mm)
+    tops = np.array([(p.top_centre()[0], p.top_centre()[1], -p.top_centre()[2]) for p in f.scene.pens])
+    for o in f.objects:  # each label's position_mm is one part's grasp point (h above the table)
+        assert np.min(np.linalg.norm(tops - np.array(o.position_mm), axis=1)) < 2e-3
+
+
+def test_the_pens_spec_covers_the_paper_pens() -> None:
+    """config/parts/pens.toml draws the paper preset's pens: whole length, width and thickness ranges."""
+    spec = load_part_spec(PARTS / "pens.toml")
+    kind = PRESETS["paper"].pens[0]
+    whole = (spec.length_mm[0] + spec.cap.length_mm[0], spec.length_mm[1] + spec.cap.length_mm[1])
+    assert whole[0] <= kind.length_mm[0] and kind.length_mm[1] <= whole[1] <= kind.length_mm[1] + 2.0
+    assert spec.width_mm == kind.width_mm and spec.thickness_mm == kind.thickness_mm
+    assert set(spec.colors) == set(kind.body_colors) and set(spec.cap.colors) == set(kind.cap_colors)
