@@ -1,9 +1,12 @@
-"""Random scene layout: camera, board, a bin raised on a wedge, pens stacked without interpenetration.
+"""Random scene layout: camera, board, a bin raised on a wedge, pens (or parts of part specs) stacked without
+interpenetration.
 
 World coordinates are the board frame made right-handed (FORMATS.md §1): x toward marker ID1, y toward ID2,
 z *into* the table, so a height above the table is h = −z. A camera with R = I looks straight down with its
 image x along board x. Pens are placed by dropping them one by one onto a height field of the bin floor: each
-rests on the highest support under it (floor or earlier pens), tilting when it lies across another pen.
+rests on the highest support under it (floor or earlier pens), tilting when it lies across another pen. Parts of
+a spec (``--part``) are built of the same sections (:class:`PenPart`, of any shape of FORMATS.md §5) and dropped
+the same way.
 """
 
 from __future__ import annotations
