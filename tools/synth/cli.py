@@ -29,7 +29,9 @@ def _families_help() -> str:
               "  binpick synth --out data/train --frames 2000 --seed 1 --preset wide \\",
               "      --exclude bin=black_esd --exclude pens=round_markers      # a training set without them",
               "  binpick synth --out data/test_black --frames 500 --seed 2 --preset wide --family bin=black_esd",
-              "  binpick synth --out data/p --frames 10 --seed 3 --family bin=black_esd --family pens=round_markers"]
+              "  binpick synth --out data/p --frames 10 --seed 3 --family bin=black_esd --family pens=round_markers",
+              "  binpick synth --out data/mixed --frames 2000 --seed 4 --preset wide \\",
+              "      --part config/parts/pens.toml --part config/parts/aa-cell.toml   # part specs: docs/your-parts.md"]
     return "\n".join(lines)
 
 
