@@ -1,6 +1,7 @@
-"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw, tilt and visible fraction of each pen.
+"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw, tilt, visible fraction and class of
+each pen or part of a spec.
 
-The rbox is aligned with the pen's projected axis and encloses its full projected silhouette (occluded parts
+The rbox is aligned with the part's projected axis and encloses its full projected silhouette (occluded parts
 included), mapped into the ROI by the homography of the true marker centres.
 """
 

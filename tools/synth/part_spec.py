@@ -161,6 +161,7 @@ def parse_part_spec(data: Any, file: str | Path) -> PartSpec:
 
 
 def _check_required(cls: type, table: dict[str, Any], file: str | Path, key: str) -> None:
+    """A key without a default that the table leaves out is refused by name (the loader would not name it)."""
     for f in fields(cls):
         if f.default is MISSING and f.default_factory is MISSING and f.name not in table:
             raise _renamed(ConfigError(file, f"{key}.{f.name}", "missing"))
