@@ -19,7 +19,7 @@ from tools.synth.generate import SyntheticFrame, generate_frame
 from tools.synth.groundtruth import pen_rbox, true_roi_homography
 from tools.synth.part_spec import SHAPES, PartSpec, load_part_spec
 from tools.synth.presets import PRESETS
-from tools.synth.render import PEN_ID0, _intersect_pen
+from tools.synth.render import PEN_ID0, intersect_pen
 from tools.synth.scene import Pen
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,10 +107,10 @@ def test_the_labelled_box_fits_the_drawn_part(shape: str, tmp_path: Path) -> Non
 def _grasp_checks(f: SyntheticFrame, pen: Pen, offset_mm: float) -> None:
     top = pen.top_centre()
     cam = f.scene.camera
-    t, _, _, _ = _intersect_pen(cam.C, (top - cam.C)[None], pen)
+    t, _, _, _ = intersect_pen(cam.C, (top - cam.C)[None], pen)
     assert t[0] == pytest.approx(1.0, abs=1e-6)  # the camera's ray meets this part first at the grasp point
     down = -pen.R[:, 2]
-    t_down, _, _, _ = _intersect_pen(top - 50.0 * down, down[None], pen)
+    t_down, _, _, _ = intersect_pen(top - 50.0 * down, down[None], pen)
     assert t_down[0] == pytest.approx(50.0, abs=1e-6)  # nothing of the part above it: it is its top
     cap = min(pen.parts, key=lambda p: p.x1 - p.x0)
     cap_end = cap.x0 if cap.x0 < 0 else cap.x1

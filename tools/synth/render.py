@@ -162,7 +162,7 @@ def render(scene: Scene) -> Render:
     pen_local = {}
     for i, pen in enumerate(scene.pens):
         idx = _pixels_covering(cam, pen.outline_points())
-        tp, n_p, loc_p, part_p = _intersect_pen(o, d[idx], pen)
+        tp, n_p, loc_p, part_p = intersect_pen(o, d[idx], pen)
         silhouettes.append(int(np.isfinite(tp).sum()))
         closer = tp < t[idx]
         sel = idx[closer]
@@ -206,7 +206,8 @@ def _cylinder_hull(c: EllipticCylinder, n: int = 16) -> np.ndarray:
     return c.origin + np.concatenate(ends) @ c.R.T
 
 
-def _intersect_pen(o: np.ndarray, d: np.ndarray, pen: Pen) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def intersect_pen(o: np.ndarray, d: np.ndarray, pen: Pen) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """First hit of rays from ``o`` along ``d`` on any section of a pen or part: (t, normal, local point, section)."""
     t = np.full(len(d), np.inf)
     n = np.zeros((len(d), 3))
     loc = np.zeros((len(d), 3))
@@ -266,7 +267,7 @@ def _shadow_mask(scene: Scene, p: np.ndarray, ids: np.ndarray) -> np.ndarray:
         idx = _pixels_covering(cam, np.concatenate([pts, on_floor]))
         idx = idx[(ids[idx] != PEN_ID0 + i) & (ids[idx] != TABLE) & (lit[idx] > 0)]
         if len(idx):
-            hit = _blocked(light, p[idx], lambda oo, dd, pen=pen: _intersect_pen(oo, dd, pen)[0])
+            hit = _blocked(light, p[idx], lambda oo, dd, pen=pen: intersect_pen(oo, dd, pen)[0])
             lit[idx[hit]] = 0.0
     return lit
 
