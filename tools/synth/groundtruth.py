@@ -1,6 +1,7 @@
-"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw, tilt and visible fraction of each pen.
+"""Ground truth of a generated frame, per FORMATS.md: rbox, pick point, yaw, tilt, visible fraction and class of
+each pen or part of a spec.
 
-The rbox is aligned with the pen's projected axis and encloses its full projected silhouette (occluded parts
+The rbox is aligned with the part's projected axis and encloses its full projected silhouette (occluded parts
 included), mapped into the ROI by the homography of the true marker centres.
 """
 
@@ -70,5 +71,5 @@ def ground_truth(scene: Scene, r: Render, size_px: int) -> list[GroundTruthObjec
         visible = int(np.count_nonzero(r.ids == PEN_ID0 + i))
         position, yaw, tilt = pen_position(pen)
         objects.append(GroundTruthObject(pen_rbox(scene, pen, H), position, yaw,
-                                         min(1.0, visible / r.silhouette_px[i]), "pen", tilt))
+                                         min(1.0, visible / r.silhouette_px[i]), pen.cls, tilt))
     return objects

@@ -162,7 +162,7 @@ def render(scene: Scene) -> Render:
     pen_local = {}
     for i, pen in enumerate(scene.pens):
         idx = _pixels_covering(cam, pen.outline_points())
-        tp, n_p, loc_p, part_p = _intersect_pen(o, d[idx], pen)
+        tp, n_p, loc_p, part_p = intersect_pen(o, d[idx], pen)
         silhouettes.append(int(np.isfinite(tp).sum()))
         closer = tp < t[idx]
         sel = idx[closer]
@@ -171,7 +171,7 @@ def render(scene: Scene) -> Render:
         normal[sel] = n_p[closer]
         colors = np.array([p.color for p in pen.all_parts()], np.float32)
         albedo[sel] = colors[part_p[closer]]
-        spec[sel] = 0.25
+        spec[sel] = pen.specular
         shin[sel] = 25.0
         pen_local[i] = (sel, loc_p[closer], part_p[closer])
         if clear is not None:
@@ -206,20 +206,24 @@ def _cylinder_hull(c: EllipticCylinder, n: int = 16) -> np.ndarray:
     return c.origin + np.concatenate(ends) @ c.R.T
 
 
-def _intersect_pen(o: np.ndarray, d: np.ndarray, pen: Pen) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def intersect_pen(o: np.ndarray, d: np.ndarray, pen: Pen) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """First hit of rays from ``o`` along ``d`` on any section of a pen or part: (t, normal, local point, section)."""
     t = np.full(len(d), np.inf)
     n = np.zeros((len(d), 3))
     loc = np.zeros((len(d), 3))
     part = np.zeros(len(d), np.int32)
-    for k, solid in enumerate(pen.solids()):
-        tk, nk, lk = intersect_elliptic_cylinder(o, d, solid)
-        better = tk < t
-        t[better], n[better], loc[better], part[better] = tk[better], nk[better], lk[better], k
+    for k, solids in enumerate(pen.solids()):
+        for solid in solids:
+            tk, nk, lk = solid.hit(o, d)
+            better = tk < t
+            t[better], n[better], loc[better], part[better] = tk[better], nk[better], lk[better], k
     return t, n, loc, part
 
 
 def _print_text(pen: Pen, sel: np.ndarray, loc: np.ndarray, part: np.ndarray, albedo: np.ndarray) -> None:
     """The pen's printed text on the top of its body, on a label patch when it has one."""
+    if pen.text is None:
+        return
     body = 1
     x0, x1 = pen.text_span
     a = pen.parts[body].a
@@ -263,7 +267,7 @@ def _shadow_mask(scene: Scene, p: np.ndarray, ids: np.ndarray) -> np.ndarray:
         idx = _pixels_covering(cam, np.concatenate([pts, on_floor]))
         idx = idx[(ids[idx] != PEN_ID0 + i) & (ids[idx] != TABLE) & (lit[idx] > 0)]
         if len(idx):
-            hit = _blocked(light, p[idx], lambda oo, dd, pen=pen: _intersect_pen(oo, dd, pen)[0])
+            hit = _blocked(light, p[idx], lambda oo, dd, pen=pen: intersect_pen(oo, dd, pen)[0])
             lit[idx[hit]] = 0.0
     return lit
 
