@@ -73,11 +73,13 @@ class GroundTruthObject:
     tilt_deg: float | None = None
     """The long axis's angle above the table, in (−90, 90), positive when it rises toward ``yaw_deg``'s direction
     (optional: None where not labelled)."""
+    marked_difficult: bool = False
+    """Marked difficult by whoever labelled it (``"difficult": true``), whatever its visible fraction."""
 
     @property
     def difficult(self) -> bool:
-        """PASCAL VOC 'difficult': less than half of the object is visible."""
-        return self.visible_fraction < 0.5
+        """PASCAL VOC 'difficult': less than half of the object is visible, or marked so by its labeller."""
+        return self.marked_difficult or self.visible_fraction < 0.5
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"rbox": [round(float(v), 3) for v in self.rbox]}
@@ -89,6 +91,8 @@ class GroundTruthObject:
             out["tilt_deg"] = round(float(self.tilt_deg), 3)
         out["visible_fraction"] = round(float(self.visible_fraction), 4)
         out["class"] = self.class_name
+        if self.marked_difficult:
+            out["difficult"] = True
         return out
 
 
@@ -181,9 +185,12 @@ def _parse_objects(value: Any, path: Path) -> list[GroundTruthObject]:
         tilt = o.get("tilt_deg")
         if tilt is not None and (isinstance(tilt, bool) or not isinstance(tilt, int | float) or not -90 < tilt < 90):
             raise RecordingError(path, f"{where}.tilt_deg: expected a number in (-90, 90)")
+        marked = o.get("difficult", False)
+        if not isinstance(marked, bool):
+            raise RecordingError(path, f"{where}.difficult: expected true or false")
         out.append(GroundTruthObject(tuple(rbox.tolist()), None if pos is None else tuple(pos.tolist()),
                                      None if yaw is None else float(yaw), float(vis), str(o.get("class", "pen")),
-                                     None if tilt is None else float(tilt)))
+                                     None if tilt is None else float(tilt), marked))
     return out
 
 

@@ -51,6 +51,7 @@ OBJECTS = [
                       visible_fraction=0.93, class_name="pen", tilt_deg=-12.25),
     GroundTruthObject(rbox=(10.0, 20.0, 30.0, 10.0, 0.0), position_mm=None, yaw_deg=None, visible_fraction=0.4,
                       class_name="marker-cap"),
+    GroundTruthObject(rbox=(50.0, 60.0, 40.0, 12.0, 90.0), visible_fraction=0.8, marked_difficult=True),
 ]
 
 
@@ -119,7 +120,7 @@ def test_round_trip(rec: Path) -> None:
     np.testing.assert_array_equal(frames[1].K, K1)  # ... unless the frame overrides it
     assert frames[0].objects is None and frames[0].extra == {}
     assert frames[1].objects == OBJECTS
-    assert frames[1].objects[1].difficult and not frames[1].objects[0].difficult
+    assert [o.difficult for o in frames[1].objects] == [False, True, True]  # hidden, or marked by the labeller
     assert frames[1].extra == {"exposure_us": 8000, "note": "gloves on", "tags": ["a", "b"]}
 
 
@@ -304,6 +305,7 @@ def test_truncated_png(rec: Path) -> None:
     (lambda d: d["objects"][0].update(tilt_deg=90), "objects[0].tilt_deg: expected a number in (-90, 90)"),
     (lambda d: d["objects"][1].update(tilt_deg="up"), "objects[1].tilt_deg: expected a number in (-90, 90)"),
     (lambda d: d["objects"][0].update(tilt_deg=True), "objects[0].tilt_deg: expected a number"),
+    (lambda d: d["objects"][2].update(difficult="yes"), "objects[2].difficult: expected true or false"),
     (lambda d: d.update(objects={"rbox": [1, 2, 3, 4, 5]}), "objects: expected an array"),
     (lambda d: d.update(K=[[1, 0], [0, 1]]), "K: expected finite numbers of shape (3, 3)"),
     (lambda d: d.update(timestamp_s="noon"), "timestamp_s: expected a number"),
