@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("tools.dataset_cmd", "validate and summarise a recording, or warp it into a .rbox ROI set"),
     "synth": ("tools.synth.cli", "generate synthetic RGB-D bin scenes with ground truth"),
     "import": ("tools.labels.import_cmd", "convert roLabelImg / DOTA annotations into a .rbox image set"),
+    "label": ("tools.labels.label_cmd", "label a recording's frames in the browser, boxes pre-filled by a model"),
     "priors": ("tools.priors_cmd", "count DRBox-v2 priors and time their matching per angle step (Table 1)"),
     "train": ("tools.train_cmd", "train a DRBox-v2 detector (needs the train extra)"),
     "train-rebox": ("tools.train_rebox_cmd", "train the second stage that re-boxes each detection (train extra)"),
