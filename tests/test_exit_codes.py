@@ -35,6 +35,7 @@ WITH_CONFIG: dict[str, Argv] = {
     "soak": lambda c, r, t: ["soak", "--config", str(c), "--json", str(t / "soak.json"), "--minutes", "0.01"],
     "families": lambda c, r, t: ["families", "--data", str(t / "f"), "--table", str(t / "t.md"), "--frames", "1",
                                  "--only", "paper", "--config", str(c)],
+    "label": lambda c, r, t: ["label", str(r), "--port", "0", "--config", str(c)],
 }
 """Every in-process subcommand with a ``--config`` option (``run`` starts the daemon: a subprocess below)."""
 
@@ -98,7 +99,10 @@ def test_the_daemon(entry: list[str], text: str, code: int, tmp_path: Path) -> N
     lambda r, t: ["bench", "--dataset", str(t / "missing"), "--json", str(t / "b.json"), "--model", str(MODEL)],
     lambda r, t: ["calibrate", "markers", "--recording", str(t / "missing"), "--picture", str(t / "m.png")],
     lambda r, t: ["dataset", "check", str(t / "missing")],
-], ids=["eval: no dataset", "eval: no model", "bench: no dataset", "calibrate: no recording", "dataset: none"])
+    lambda r, t: ["label", str(t / "missing"), "--port", "0"],
+    lambda r, t: ["label", str(r), "--port", "0", "--model", str(t / "missing.onnx")],
+], ids=["eval: no dataset", "eval: no model", "bench: no dataset", "calibrate: no recording", "dataset: none",
+        "label: no recording", "label: no model"])
 def test_a_runtime_failure_exits_1(argv: Callable[[Path, Path], list[str]], recording: Path, tmp_path: Path,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     assert binpick(argv(recording, tmp_path)) == 1

@@ -221,3 +221,26 @@ def test_the_command_refuses_a_missing_recording(tmp_path: Path) -> None:
     result = subprocess.run([sys.executable, "-m", "tools.cli", "label", str(tmp_path / "nowhere"), "--port", "0"],
                             cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 1 and f"{tmp_path / 'nowhere'}: not a directory" in result.stderr
+
+
+def test_a_frame_without_markers_has_no_roi_and_cannot_be_saved(truth: dict[int, list[dict[str, Any]]],
+                                                                 tmp_path: Path) -> None:
+    color = tmp_path / "rec" / "frames" / "000001.color.png"
+    cv2.imwrite(str(color), np.full((480, 640, 3), 128, np.uint8))  # the markers gone: a plain grey frame
+    before = frame_json(tmp_path / "rec", 1).read_bytes()
+    with serving(tmp_path / "rec") as base:
+        frame = get_json(base + "api/frames/1")
+        assert frame["roi"] is False and frame["objects"] == []
+        assert "frame 1: its markers cannot be resolved" in frame["message"]
+        status, answer = post(base + "api/frames/1", {"objects": []})
+        assert status == 400 and "frame 1: its markers cannot be resolved" in answer["error"]
+    assert frame_json(tmp_path / "rec", 1).read_bytes() == before
+
+
+@pytest.mark.parametrize("port", ["70000", "-1", "http"])
+def test_the_command_refuses_a_port_out_of_range(port: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.cli import main as binpick
+
+    with pytest.raises(SystemExit) as info:
+        binpick(["label", str(tmp_path), "--port", port])
+    assert info.value.code == 2 and "--port" in capsys.readouterr().err

@@ -137,3 +137,28 @@ def test_a_box_dragged_out_of_the_roi_is_refused_with_a_message(browser: Any, ur
     assert f"objects[{k}].rbox" in message and "reaches outside the 300 x 300 px ROI" in message
     assert path.read_bytes() == unsaved
     assert "unsaved" in browser.find_element(By.ID, "dirty").text
+
+
+def test_keys_and_handles_edit_add_and_delete_boxes(browser: Any, url: str, recording: Path) -> None:
+    prefill = get_json(url + "api/frames/1")["objects"]
+    browser.get(url)
+    wait(browser, lambda d: d.find_element(By.TAG_NAME, "body").get_attribute("data-loaded") == "1", "frame 1")
+    zoom = browser.find_element(By.ID, "roi").rect["width"] / 300
+    keys = ActionChains(browser)
+    keys.send_keys(Keys.TAB, "x", *"wwwww").key_down(Keys.SHIFT).send_keys("d").key_up(Keys.SHIFT)  # box 0
+    keys.send_keys(Keys.TAB, Keys.DELETE, "n").perform()  # box 1 deleted; a new box in the middle, selected
+    ActionChains(browser).click_and_hold(browser.find_element(By.CSS_SELECTOR, "#roi rect.handle.len")) \
+        .move_by_offset(round(10 * zoom), 0).release().perform()  # its end 10 px further out: 20 px longer
+    ActionChains(browser).click_and_hold(browser.find_element(By.CSS_SELECTOR, "#roi circle.handle.rot")) \
+        .move_by_offset(round(-48 * zoom), round(-48 * zoom)).release().perform()  # straight above its centre
+    ActionChains(browser).send_keys(Keys.ENTER).perform()
+    wait(browser, lambda d: "saved" in d.find_element(By.ID, "message").text, "the save")
+
+    saved = saved_objects(recording)
+    assert len(saved) == len(prefill)
+    first = prefill[0]["rbox"]
+    assert saved[0]["difficult"] is True
+    assert saved[0]["rbox"] == pytest.approx([*first[:2], first[2] + 5, first[3] + 10, first[4]], abs=1e-3)
+    assert [o["rbox"] for o in saved[1:-1]] == [o["rbox"] for o in prefill[2:]]  # box 1 gone, the others kept
+    assert saved[-1]["rbox"] == pytest.approx([149.5, 149.5, 80.0, 16.0, 90.0], abs=1.0)
+    assert saved[-1]["class"] == "pen" and "difficult" not in saved[-1] and len(saved[-1]["position_mm"]) == 3

@@ -17,6 +17,7 @@ from daemon.perception import Perception
 from daemon.recording import Recording, RecordingError
 from daemon.signals import Signals
 from tools import pipeline_args
+from tools.cli import int_at_least
 from tools.labels.label_server import DEFAULT_HOST, DEFAULT_PORT, LabelServer
 from tools.labels.labeller import Labeller
 
@@ -27,15 +28,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
                                                    "rewritten in place as frames are saved")
     parser.add_argument("--bind", default=DEFAULT_HOST,
                         help=f"address to serve on (default {DEFAULT_HOST}: this machine only)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free)")
+    parser.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free)")
     pipeline_args.add_arguments(parser, "the daemon configuration whose perception finds the ROI, pre-fills the "
                                         "boxes ([detector]) and poses the saved ones ([pose]) (default: the "
                                         "built-in defaults)")
 
 
+def _port(text: str) -> int:
+    """An argparse ``type``: a TCP port 0 .. 65535 (0: any free one)."""
+    port = int_at_least(0)(text)
+    if port > 65535:
+        raise argparse.ArgumentTypeError(f"expected a port 0 .. 65535, got {text!r}")
+    return port
+
+
 def main(args: argparse.Namespace) -> int:
     """Open the recording, serve the page and wait for SIGINT / SIGTERM."""
-    signals = Signals().install()
     try:
         recording = Recording(args.dir)
         config = pipeline_args.with_options(pipeline_args.configured(args), args)
@@ -50,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: {args.dir}: roi.size_px is {recording.info.roi_size_px}, but the model takes "
               f"{perception.size} px ROI images", file=sys.stderr)
         return 1
+    signals = Signals().install()
     try:
         server = LabelServer(Labeller(recording, perception), args.bind, args.port).start()
     except OSError as e:

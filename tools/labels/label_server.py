@@ -139,7 +139,8 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class LabelServer:
-    """The labeller's HTTP server in a daemon thread: :meth:`start` binds (port 0: any free one), :meth:`stop`."""
+    """The labeller's HTTP server in a daemon thread: built bound (port 0: any free one; OSError when taken),
+    :meth:`start` serves, :meth:`stop` closes."""
 
     def __init__(self, labeller: Labeller, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT) -> None:
         self._httpd = _Server((host, port), labeller)
@@ -153,6 +154,7 @@ class LabelServer:
         return f"http://{host}:{port}/"
 
     def start(self) -> LabelServer:
+        """Serve in a daemon thread; returns the server, for ``LabelServer(...).start()``."""
         self._thread.start()
         return self
 
