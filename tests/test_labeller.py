@@ -3,10 +3,12 @@ refuses (the file then byte for byte as it was), the real D455 frame labelled th
 
 from __future__ import annotations
 
+import http.client
 import json
 import subprocess
 import sys
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -244,3 +246,19 @@ def test_the_command_refuses_a_port_out_of_range(port: str, tmp_path: Path, caps
     with pytest.raises(SystemExit) as info:
         binpick(["label", str(tmp_path), "--port", port])
     assert info.value.code == 2 and "--port" in capsys.readouterr().err
+
+
+def test_a_save_without_a_body_or_too_large_is_refused(url: str, tmp_path: Path) -> None:
+    before = frame_json(tmp_path / "rec", 1).read_bytes()
+    assert post(url + "api/frames/1", b"")[0] == 400
+    host, port = urllib.parse.urlsplit(url).hostname, urllib.parse.urlsplit(url).port
+    connection = http.client.HTTPConnection(str(host), port, timeout=30)
+    try:  # a body announced larger than a save may be: refused before it is read
+        connection.putrequest("POST", "/api/frames/1")
+        connection.putheader("Content-Length", str((1 << 20) + 1))
+        connection.endheaders()
+        response = connection.getresponse()
+        assert response.status == 400 and "JSON body of 1 .. 1048576 bytes" in json.load(response)["error"]
+    finally:
+        connection.close()
+    assert frame_json(tmp_path / "rec", 1).read_bytes() == before

@@ -107,9 +107,10 @@ class _Handler(BaseHTTPRequestHandler):
         self._answer(lambda: handle_get(self.server.labeller, urlsplit(self.path).path))
 
     def do_POST(self) -> None:
-        length = int(self.headers.get("Content-Length") or 0)
+        text = self.headers.get("Content-Length") or "0"
+        length = int(text) if text.isdigit() else -1
         if not 0 < length <= MAX_BODY:
-            self._send(*_error(f"a save needs a JSON body of 1 .. {MAX_BODY} bytes, got {length}"))
+            self._send(*_error(f"a save needs a JSON body of 1 .. {MAX_BODY} bytes (Content-Length {text!r})"))
             self.close_connection = True
             return
         body = self.rfile.read(length)
