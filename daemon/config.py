@@ -31,6 +31,7 @@ from daemon.constraints import (
     Score,
 )
 from daemon.picking import PickRules
+from daemon.pose.sizes import ClassSizes, PartSizes
 from daemon.pose.tuning import PART_LENGTH_MM, PART_THICKNESS_MM, PoseTuning
 from daemon.publish.config import ModbusConfig
 
@@ -152,6 +153,14 @@ class PoseConfig:
     tuning: dict[str, PoseTuning] = field(default_factory=dict)
     """``[pose.tuning.<class>]``: the metric pose's tuning for the model's class of that name, over the model
     card's (:class:`~daemon.pose.tuning.PoseTuning`; keys left out take the defaults)."""
+    classes: dict[str, PartSizes] = field(default_factory=dict)
+    """``[pose.classes.<class>]``: the sizes of the model's class of that name (the keys above and
+    ``grasp_offset_mm``, each optional), over the model card's ``parts`` and then the numbers above
+    (:mod:`daemon.pose.sizes`)."""
+
+    def sizes(self) -> ClassSizes:
+        """The sizes of a class no table names: ``[pose]``'s numbers, grasped at the middle."""
+        return ClassSizes(self.part_length_mm, self.part_thickness_mm, self.part_top_height_mm)
 
 
 @dataclass(frozen=True)

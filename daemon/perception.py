@@ -10,7 +10,7 @@ detection; hidden markers with the visible ones agreeing use the baseline's homo
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -30,6 +30,7 @@ from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, 
 from daemon.pose import Pose
 from daemon.pose.metric import boxes_in_roi, metric_poses
 from daemon.pose.paper import paper_pose
+from daemon.pose.sizes import ClassSizes, PartSizes, class_sizes, grasp_point
 from daemon.pose.tuning import (
     DEFAULT_TUNING,
     PART_LENGTH_MM,
@@ -43,6 +44,8 @@ from daemon.stage_timer import StageTimer
 
 PoseMethod = Literal["metric", "paper"]
 STAGES = ("markers", "warp", "infer", "decode_nms", "pose", "total")
+ClassIds = Sequence[int] | np.ndarray
+"""Class ids, as detections number the model card's classes (from 1)."""
 
 
 @dataclass
@@ -71,7 +74,8 @@ class Perception:
     def __init__(self, board: Board, detector: Detector, *, pose_method: PoseMethod = "metric",
                  fallback_height_mm: float = 20.0, part_thickness_mm: float = PART_THICKNESS_MM,
                  part_length_mm: float = PART_LENGTH_MM, baseline: MarkerBaseline | None = None,
-                 drift_px: float = 3.0, tuning: Mapping[int, PoseTuning] | None = None) -> None:
+                 drift_px: float = 3.0, tuning: Mapping[int, PoseTuning] | None = None,
+                 sizes: Mapping[int, ClassSizes] | None = None) -> None:
         self.board = board
         self.detector = detector
         self.size = detector.size
@@ -84,6 +88,8 @@ class Perception:
         self.drift_px = drift_px
         self.tuning = dict(tuning or {})
         """Class id → the metric pose's tuning for that class (classes not in it: the defaults)."""
+        self.sizes = dict(sizes or {})
+        """Class id → its part's sizes and grasp (classes not in it: the numbers above, grasped at the middle)."""
         self._last_corners: dict[int, np.ndarray] | None = None
         """All markers of the last frame that had them all: where the next frame looks first."""
         c = board.roi_centres_mm()
@@ -98,17 +104,20 @@ class Perception:
         ``detector``: the one ``[detector]`` asks for, already loaded (the daemon keeps its own across
         calibration reloads; default: load it); ``board``: the board as a recording describes it (default
         ``[board]``); ``baseline``: the commissioning baseline (drift check). Each class's pose tuning is
-        ``[pose.tuning.<class>]``, else the model card's ``pose_tuning``, else the defaults. Raises
+        ``[pose.tuning.<class>]``, else the model card's ``pose_tuning``, else the defaults; its sizes, key by
+        key, ``[pose.classes.<class>]``'s, else the card's ``parts``, else ``[pose]``'s. Raises
         :class:`ModelError` for a model that cannot be loaded, whose input size is not ``[roi] size_px``, or that
-        does not detect a class ``[pose.tuning]`` names."""
+        does not detect a class ``[pose.tuning]`` or ``[pose.classes]`` names."""
         detector = detector or detector_for(config.detector)
         check_roi_size(config.roi.size_px, detector.card, detector.model_path)
         p = config.pose
         check_tuned_classes(p.tuning, detector.card, detector.model_path)
+        check_tuned_classes(p.classes, detector.card, detector.model_path, "pose.classes")
         return cls(board or config.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
                    part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
                    drift_px=config.calibration.drift_px,
-                   tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning))
+                   tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning),
+                   sizes=class_sizes(detector.card.classes, detector.card.parts, p.classes, p.sizes()))
 
     def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None
                 ) -> PerceptionResult:
@@ -140,33 +149,44 @@ class Perception:
         poses = self._poses(det, view, depth, K)
         if self.pose_method == "metric":
             det, poses = self._off_the_floor(det, poses)
-            centred = self._centred_on_poses(det.boxes, poses, view, K)
+            centred = self._centred_on_poses(det, poses, view, K)
             unsure = det.scores <= self.detector.sure_score
             if unsure.any():  # posed again, the sure parts' depth hidden where they lie (none at the card's threshold)
                 again = self._poses(det, view, depth, K, occluder_boxes=centred)
                 poses = [again[k] if unsure[k] else p for k, p in enumerate(poses)]
                 det, poses = self._off_the_floor(det, poses)
-                centred = self._centred_on_poses(det.boxes, poses, view, K)
+                centred = self._centred_on_poses(det, poses, view, K)
             det = replace(det, boxes=centred)
+        poses = self.grasped(poses, det.class_ids)
         timer.lap("pose")
         return PerceptionResult(view, roi, det, poses, timer.timings_ms(STAGES), check)
 
-    def _tunings(self, det: Detections) -> list[PoseTuning]:
-        """Each detection's pose tuning, by its class."""
-        return [self.tuning.get(int(c), DEFAULT_TUNING) for c in det.class_ids]
+    def tunings_of(self, class_ids: ClassIds) -> list[PoseTuning]:
+        """The pose tuning of each class id (as detections number the card's classes, from 1)."""
+        return [self.tuning.get(int(c), DEFAULT_TUNING) for c in class_ids]
+
+    def sizes_of(self, class_ids: ClassIds) -> list[ClassSizes]:
+        """The part sizes and grasp of each class id."""
+        return [self.sizes.get(int(c)) or self._base_sizes for c in class_ids]
+
+    @property
+    def _base_sizes(self) -> ClassSizes:
+        """The sizes of a class without its own: the single numbers this perception was made with."""
+        return ClassSizes(self.part_length_mm, self.part_thickness_mm, self.fallback_height_mm)
 
     def _off_the_floor(self, det: Detections, poses: list[Pose]) -> tuple[Detections, list[Pose]]:
         """The detections without those whose depth shows the floor: a box measured lower than ``floor_share``
         of a part's thickness above the table holds no part; it lies between parts."""
-        floor = np.array([not p.low_confidence and p.position_mm[2] < t.floor_share * self.part_thickness_mm
-                          for p, t in zip(poses, self._tunings(det), strict=True)], bool)
+        floor = np.array([not p.low_confidence and p.position_mm[2] < t.floor_share * s.part_thickness_mm
+                          for p, t, s in zip(poses, self.tunings_of(det.class_ids), self.sizes_of(det.class_ids),
+                                             strict=True)], bool)
         if not floor.any():
             return det, poses
         keep = np.flatnonzero(~floor)
         return (Detections(det.boxes[keep], det.scores[keep], det.class_ids[keep]),
                 [poses[k] for k in keep])
 
-    def _centred_on_poses(self, boxes: np.ndarray, poses: list[Pose], view: RoiView, K: np.ndarray) -> np.ndarray:
+    def _centred_on_poses(self, det: Detections, poses: list[Pose], view: RoiView, K: np.ndarray) -> np.ndarray:
         """The boxes centred on their poses' middles (those measured in the depth): the ends of a part in the
         depth place it along its axis more finely than the network's box does. Over a stack the network's box
         lies between the upper part and the one under it; centred, it is the upper part's, as its pose already
@@ -174,11 +194,12 @@ class Perception:
         accurate side."""
         measured = np.flatnonzero([not p.low_confidence for p in poses])
         if not len(measured):
-            return boxes
+            return det.boxes
         assert view.pose is not None
-        out = boxes.copy()
-        seen = boxes_in_roi([poses[k] for k in measured], view.H, K, view.pose, self.part_thickness_mm,
-                            self.part_length_mm)
+        out = det.boxes.copy()
+        sizes = self.sizes_of(det.class_ids)
+        seen = boxes_in_roi([poses[k] for k in measured], view.H, K, view.pose,
+                            [sizes[k].part_thickness_mm for k in measured], [sizes[k].part_length_mm for k in measured])
         out[measured, :2] = seen[:, :2]
         own = np.array([poses[k].length_mm > 0 for k in measured], bool)
         out[measured[own], 2] = seen[own, 2]
@@ -193,10 +214,26 @@ class Perception:
         if self.pose_method == "paper":
             h_c = camera_height_mm(view.pose)
             return [paper_pose(b, H_inv, depth, self.mm_per_px, h_c) for b in det.boxes]
-        return metric_poses(det.boxes, H_inv, depth, K, view.pose, fallback_height_mm=self.fallback_height_mm,
-                            part_thickness_mm=self.part_thickness_mm, part_length_mm=self.part_length_mm,
-                            occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes,
-                            tunings=self._tunings(det))
+        return self.metric_poses(det.boxes, det.class_ids, view, depth, K,
+                                 occluders=det.scores > self.detector.sure_score, occluder_boxes=occluder_boxes)
+
+    def metric_poses(self, boxes: np.ndarray, class_ids: ClassIds, view: RoiView, depth: np.ndarray,
+                     K: np.ndarray, *, occluders: np.ndarray | None = None, occluder_boxes: np.ndarray | None = None
+                     ) -> list[Pose]:
+        """The metric poses of ``boxes`` (ROI px) on a frame's depth, each measured with its class's tuning and
+        sizes (:func:`daemon.pose.metric.metric_poses`, whose ``occluders`` and ``occluder_boxes`` these are);
+        at the parts' middles, not yet moved to their grasp (:meth:`grasped`)."""
+        assert view.pose is not None
+        sizes = self.sizes_of(class_ids)
+        return metric_poses(boxes, np.linalg.inv(view.H), depth, K, view.pose,
+                            fallback_height_mm=[s.part_top_height_mm for s in sizes],
+                            part_thickness_mm=[s.part_thickness_mm for s in sizes],
+                            part_length_mm=[s.part_length_mm for s in sizes],
+                            occluders=occluders, occluder_boxes=occluder_boxes, tunings=self.tunings_of(class_ids))
+
+    def grasped(self, poses: Sequence[Pose], class_ids: ClassIds) -> list[Pose]:
+        """Each pose moved to its class's grasp point (``grasp_offset_mm`` along the part's axis)."""
+        return [grasp_point(p, s.grasp_offset_mm) for p, s in zip(poses, self.sizes_of(class_ids), strict=True)]
 
 
 def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:
@@ -208,9 +245,10 @@ def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:
                          f"(its card's input_size_px): set roi.size_px = {s} or use a model trained at {size_px} px")
 
 
-def check_tuned_classes(tuned: Mapping[str, PoseTuning], card: ModelCard, model: Path) -> None:
-    """Every ``[pose.tuning.<class>]`` table must name one of the model's classes: a misspelt name would leave
-    its class on the defaults without a word."""
+def check_tuned_classes(tuned: Mapping[str, PoseTuning | PartSizes], card: ModelCard, model: Path,
+                        key: str = "pose.tuning") -> None:
+    """Every ``[pose.tuning.<class>]`` (or ``[pose.classes.<class>]``, ``key``) table must name one of the
+    model's classes: a misspelt name would leave its class on the defaults without a word."""
     if unknown := unknown_classes(tuned, card.classes):
-        raise ModelError(f"pose.tuning.{unknown[0]} in the configuration: {model} detects no class {unknown[0]!r} "
+        raise ModelError(f"{key}.{unknown[0]} in the configuration: {model} detects no class {unknown[0]!r} "
                          f"(the classes in {card_path(model)}: {', '.join(card.classes)})")

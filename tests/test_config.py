@@ -134,7 +134,7 @@ def _keys(cls: type, prefix: str = "") -> set[str]:
 
 
 def _flatten(data: dict, prefix: str = "",
-             stop: frozenset[str] = frozenset({"board.markers", "pose.tuning"})) -> set[str]:
+             stop: frozenset[str] = frozenset({"board.markers", "pose.tuning", "pose.classes"})) -> set[str]:
     out = set()
     for k, v in data.items():
         key = f"{prefix}{k}"

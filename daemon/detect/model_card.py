@@ -17,6 +17,7 @@ from daemon.atomic import write_json_atomic
 from daemon.config import load_tagged_json
 from daemon.detect.encoding import VARIANCES
 from daemon.detect.priors import PriorConfig
+from daemon.pose.sizes import PartSizes
 from daemon.pose.tuning import PoseTuning, unknown_classes
 
 CARD_FORMAT = "binpick-model/1"
@@ -82,13 +83,19 @@ class ModelCard:
     """Class name → the metric pose's tuning for that class's parts (:class:`~daemon.pose.tuning.PoseTuning`; keys
     left out take the defaults); the configuration's ``[pose.tuning.<class>]`` replaces it. Optional: written only
     when there is one."""
+    parts: dict[str, PartSizes] = field(default_factory=dict)
+    """Class name → its part's sizes and grasp (:class:`~daemon.pose.sizes.PartSizes`, each key optional), over
+    the configuration's ``[pose]`` numbers and under its ``[pose.classes.<class>]``; ``binpick export --part``
+    writes them from the part specs. Optional: written only when there are some."""
     format: str = CARD_FORMAT
 
     def to_json(self) -> dict[str, Any]:
-        """The card as JSON data; without ``pose_tuning`` when it is empty, so cards without one stay as they are."""
+        """The card as JSON data; without ``pose_tuning`` or ``parts`` when empty, so cards without them stay as
+        they are."""
         data = asdict(self)
-        if not self.pose_tuning:
-            del data["pose_tuning"]
+        for key in ("pose_tuning", "parts"):
+            if not data[key]:
+                del data[key]
         return data
 
 
@@ -130,9 +137,10 @@ def load_card(path: str | Path) -> ModelCard:
         raise ModelError(f"{path}: classes: expected at least one class name")
     if problem := threshold_problem(card.score_threshold, card.nms_iou, card.nms_iou_unsure):
         raise ModelError(f"{path}: {problem[0]}: {problem[1]}")
-    if unknown := unknown_classes(card.pose_tuning, card.classes):
-        raise ModelError(f"{path}: pose_tuning.{unknown[0]}: expected one of the card's classes "
-                         f"({', '.join(card.classes)})")
+    for key, tables in (("pose_tuning", card.pose_tuning), ("parts", card.parts)):
+        if unknown := unknown_classes(tables, card.classes):
+            raise ModelError(f"{path}: {key}.{unknown[0]}: expected one of the card's classes "
+                             f"({', '.join(card.classes)})")
     if card.input_channels not in INPUT_LAYOUTS:
         raise ModelError(f"{path}: input_channels: expected 3 (BGR) or 4 (BGR + height), got {card.input_channels}")
     return card

@@ -25,9 +25,12 @@ from daemon.pose.top_line import fit_height_along_axis, line_support, median
 from daemon.pose.tuning import DEFAULT_TUNING, PoseTuning
 from daemon.projection import board_points, board_to_roi, box_quads_px, on_height, outlines_px, pixel_rays, roi_to_image
 
+PerBox = float | Sequence[float] | np.ndarray
+"""A size given once for every box or once per box."""
+
 
 def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, pose: BoardPose, *,
-                 fallback_height_mm: float, part_thickness_mm: float, part_length_mm: float = 0.0,
+                 fallback_height_mm: PerBox, part_thickness_mm: PerBox, part_length_mm: PerBox = 0.0,
                  occluders: np.ndarray | None = None, occluder_boxes: np.ndarray | None = None,
                  tunings: Sequence[PoseTuning] | None = None) -> list[Pose]:
     """Poses of all detections of a frame; each object's depth leaves out the objects lying on top of it.
@@ -41,9 +44,12 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     one's depth; ``occluder_boxes`` (N, 5) where they cover it (None: the boxes themselves), e.g. the boxes
     centred on their parts by a first pass. ``tunings`` gives each box's :class:`PoseTuning` (None: the
     defaults for all); ``part_length_mm`` 0 takes each box's length. Where the depth over a part is missing,
-    its top is ``fallback_height_mm`` and its pose is flagged low-confidence.
+    its top is ``fallback_height_mm`` and its pose is flagged low-confidence. The three sizes are one number for
+    every box or one per box (each detection's class's, :mod:`daemon.pose.sizes`).
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    fallback, thickness, length = (per_box(v, len(boxes)) for v in (fallback_height_mm, part_thickness_mm,
+                                                                   part_length_mm))
     tunings = [DEFAULT_TUNING] * len(boxes) if tunings is None else list(tunings)
     cover = np.ones(len(boxes), bool) if occluders is None else np.asarray(occluders, bool)
     quads = outlines_px(H_inv, boxes if occluder_boxes is None else np.asarray(occluder_boxes, np.float64))
@@ -69,13 +75,23 @@ def metric_poses(boxes: np.ndarray, H_inv: np.ndarray, depth_mm: np.ndarray, K: 
     rough = rough_heights([highest_first(k, first) for k in range(len(boxes))])
     poses = []
     for k, (p, pts, t) in enumerate(zip(patches, points, tunings, strict=True)):
-        above = [m for m in highest_first(k, rough) if _lies_on(rough[others[k][m]], rough[k], part_thickness_mm / 2)]
+        above = [m for m in highest_first(k, rough) if _lies_on(rough[others[k][m]], rough[k], thickness[k] / 2)]
         keep, share = p.select(above, t.min_depth_pixels)
-        poses.append(_pose_from_depth(origin, rays[k], pts, keep, share, fallback_height_mm=fallback_height_mm,
-                                      part_thickness_mm=part_thickness_mm, part_length_mm=part_length_mm,
+        poses.append(_pose_from_depth(origin, rays[k], pts, keep, share, fallback_height_mm=float(fallback[k]),
+                                      part_thickness_mm=float(thickness[k]), part_length_mm=float(length[k]),
                                       points_past=partial(_points_past_strip, depth_mm, boxes[k], H_inv, K_inv, pose,
                                                           t), tuning=t))
     return poses
+
+
+def per_box(value: PerBox, n: int) -> np.ndarray:
+    """A size for each of ``n`` boxes (n,): one number repeated, or one per box (checked to be ``n``)."""
+    out = np.asarray(value, dtype=np.float64)
+    if out.ndim == 0:
+        return np.full(n, float(out))
+    if out.shape != (n,):
+        raise ValueError(f"expected one size or {n} (one per box), got an array of shape {out.shape}")
+    return out
 
 
 def _lies_on(other_mm: float | None, own_mm: float | None, margin_mm: float) -> bool:
@@ -181,8 +197,8 @@ def _pose_from_depth(origin: np.ndarray, rays: np.ndarray, strip: np.ndarray, ke
                 tilt_low_confidence=unsure_tilt, length_mm=length, fitted_tilt_deg=rise)
 
 
-def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: float,
-                 part_length_mm: float = 0.0) -> np.ndarray:
+def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: BoardPose, part_thickness_mm: PerBox,
+                 part_length_mm: PerBox = 0.0) -> np.ndarray:
     """Centre and length (N, 3: cx, cy, length px) of the box each pose's part has in the ROI, so that a box moved
     there lies where the depth put its part.
 
@@ -190,13 +206,14 @@ def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: Boar
     tilted part's axis lies up the slope from its pick point, :func:`pick_point_shift`). Given the part's length,
     its measured one (``Pose.length_mm``) or else ``part_length_mm``, the centre moves along the box to the middle
     of the part's seen extent, as a label encloses it: of a tilted part the nearer, raised end looks longer. The
-    length is that extent's (0 where no length is given).
+    length is that extent's (0 where no length is given). The sizes are one number or one per pose.
     """
     p = np.array([q.position_mm for q in poses], dtype=np.float64).reshape(-1, 3)
+    given = per_box(part_length_mm, len(poses))
     tilt, yaw, length = np.array([[math.radians(q.fitted_tilt_deg), math.radians(q.yaw_deg),
-                                   q.length_mm or part_length_mm] for q in poses]).reshape(-1, 3).T
+                                   q.length_mm or g] for q, g in zip(poses, given, strict=True)]).reshape(-1, 3).T
     along = np.column_stack([np.cos(yaw), np.sin(yaw)])
-    half = part_thickness_mm / 2
+    half = per_box(part_thickness_mm, len(poses))[:, None] / 2
     axis = np.column_stack([np.cos(tilt)[:, None] * along, -np.sin(tilt)])  # board frame, z into the table
     normal = np.column_stack([-np.sin(tilt)[:, None] * along, -np.cos(tilt)])  # up from the axis to the top
     middle = np.column_stack([p[:, :2], -p[:, 2]]) - half * normal
@@ -205,7 +222,7 @@ def boxes_in_roi(poses: Sequence[Pose], H: np.ndarray, K: np.ndarray, pose: Boar
     has = np.flatnonzero(length > 0)
     if not len(has):
         return out
-    rims = np.stack([middle[has] + e * length[has, None] / 2 * axis[has] + r * half * normal[has]
+    rims = np.stack([middle[has] + e * length[has, None] / 2 * axis[has] + r * half[has] * normal[has]
                      for e in (1.0, -1.0) for r in (1.0, -1.0)], axis=1)  # (M, 4, 3): top and bottom of both ends
     q = board_to_roi(rims.reshape(-1, 3), H, K, pose).reshape(-1, 4, 2)
     d = q[:, :2].mean(axis=1) - q[:, 2:].mean(axis=1)

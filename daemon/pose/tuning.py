@@ -155,7 +155,7 @@ def class_tunings(classes: Sequence[str], card: Mapping[str, PoseTuning], config
     return {k: config.get(name) or card.get(name) or DEFAULT_TUNING for k, name in enumerate(classes, start=1)}
 
 
-def unknown_classes(tuned: Mapping[str, PoseTuning], classes: Sequence[str]) -> list[str]:
+def unknown_classes(tuned: Mapping[str, object], classes: Sequence[str]) -> list[str]:
     """The class names ``tuned`` has a table for that are none of ``classes``, sorted: a misspelt name would
     otherwise leave its class on the defaults without a word."""
     return sorted(set(tuned) - set(classes))

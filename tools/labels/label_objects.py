@@ -18,8 +18,6 @@ import numpy as np
 from daemon.markers import RoiView
 from daemon.perception import Perception
 from daemon.pose import Pose
-from daemon.pose.metric import metric_poses
-from daemon.pose.tuning import DEFAULT_TUNING
 from daemon.recording import GroundTruthObject
 
 MAX_OBJECTS = 1000
@@ -99,16 +97,13 @@ def _inside_roi(rbox: tuple[float, float, float, float, float], size: int) -> bo
 
 def box_poses(boxes: Sequence[LabelledBox], classes: Sequence[str], perception: Perception, view: RoiView,
               depth: np.ndarray, K: np.ndarray) -> list[Pose]:
-    """Each box's metric pose on the frame's depth, with the pose settings and per-class tuning ``perception``
-    runs (every box may cover the others, as a sure detection does)."""
+    """Each box's metric pose on the frame's depth, with the pose settings and per-class tuning and sizes
+    ``perception`` runs (every box may cover the others, as a sure detection does), at its class's grasp point."""
     if not boxes:
         return []
-    assert view.pose is not None
-    tunings = [perception.tuning.get(classes.index(b.class_name) + 1, DEFAULT_TUNING) for b in boxes]
-    return metric_poses(np.array([b.rbox for b in boxes], np.float64), np.linalg.inv(view.H), depth, K, view.pose,
-                        fallback_height_mm=perception.fallback_height_mm,
-                        part_thickness_mm=perception.part_thickness_mm, part_length_mm=perception.part_length_mm,
-                        tunings=tunings)
+    ids = [classes.index(b.class_name) + 1 for b in boxes]
+    poses = perception.metric_poses(np.array([b.rbox for b in boxes], np.float64), ids, view, depth, K)
+    return perception.grasped(poses, ids)
 
 
 def labelled_objects(boxes: Sequence[LabelledBox], poses: Sequence[Pose]) -> list[GroundTruthObject]:
