@@ -67,7 +67,7 @@ def _eval_frame(cfg: Path, recording: Path, *flags: str) -> tuple[np.ndarray, np
     rec = Recording(recording)
     perception = Perception.from_config(config, board=rec.info.board)
     frames, *_ = eval_cmd._recording_frames(args, rec, perception, config.picking, None,
-                                            perception.detector.sure_score)
+                                            perception.detector.sure_score, list(perception.detector.card.classes))
     return frames[0].det_boxes, frames[0].det_position_mm
 
 

@@ -35,8 +35,10 @@ from tools.evaluation.pose_errors import LEANING_DEG
 from tools.evaluation.report import (
     HardCase,
     build_report,
+    class_block,
     evaluate,
     hard_cases,
+    per_class,
     plot_pr_curves,
     pr_curves,
     write_report,
@@ -96,11 +98,19 @@ def _picks(result: PerceptionResult, rules: PickRules, operating: float, depth: 
     return select_picks(above, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
 
 
+def class_ids(names: Sequence[str], classes: list[str]) -> np.ndarray:
+    """The class id of each label's class name: its place in ``classes`` (the model card's, from 1). A name the
+    model does not know is appended to ``classes``: a class of its own, which no detection can match, so that its
+    objects count as missed (in its AP, and through it in the mean)."""
+    classes += [n for n in dict.fromkeys(names) if n not in classes]
+    return np.array([classes.index(n) + 1 for n in names], np.int64)
+
+
 def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perception, rules: PickRules,
-                      plots: Path | None, operating: float
+                      plots: Path | None, operating: float, classes: list[str]
                       ) -> tuple[list[EvalFrame], list[str], StageTimes, list[FramePicks]]:
     """Each labelled frame's evaluation input, its name (frame number), the stage timings and the errors of the
-    picks the daemon would offer."""
+    picks the daemon would offer; label classes the model does not know are added to ``classes``."""
     dist = rec.info.camera.dist
     frames, timings, picks = [], StageTimes(), []
     labelled = [i for i in rec.indices if "objects" in rec.read_meta(i)]
@@ -113,7 +123,7 @@ def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perc
         ef = EvalFrame(result.detections.boxes, result.detections.scores,
                        np.array([o.rbox for o in objs], float).reshape(-1, 5),
                        np.array([o.difficult for o in objs], bool), det_classes=result.detections.class_ids,
-                       gt_classes=np.ones(len(objs), np.int64),
+                       gt_classes=class_ids([o.class_name for o in objs], classes),
                        det_position_mm=np.array([p.position_mm for p in result.poses], float).reshape(-1, 3),
                        det_yaw_deg=np.array([p.yaw_deg for p in result.poses], float),
                        gt_position_mm=gt_pos, gt_yaw_deg=np.array([o.yaw_deg or 0.0 for o in objs], float),
@@ -127,10 +137,12 @@ def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perc
     return frames, [f"{i:06d}" for i in labelled], timings, picks
 
 
-def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None
+def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | None, classes: list[str]
                  ) -> tuple[list[EvalFrame], list[str]]:
-    """Each image's evaluation input and its name."""
+    """Each image's evaluation input and its name; the set's classes the model does not know are added to
+    ``classes``."""
     rs = read_rbox_set(args.dataset)
+    names = rs.classes or ["pen"]  # a set without class names labels the one class, as binpick train reads it
     frames = []
     for n, item in enumerate(tqdm(rs.images, desc="eval", unit="image", disable=None)):
         roi = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
@@ -138,7 +150,9 @@ def _rbox_frames(args: argparse.Namespace, detector: Detector, plots: Path | Non
             raise ValueError(f"{item.image}: expected a {detector.size}x{detector.size} ROI image")
         det = detector.detect(roi)
         ef = EvalFrame(det.boxes, det.scores, item.boxes, np.zeros(len(item.boxes), bool),
-                       det_classes=det.class_ids, gt_classes=item.class_ids)
+                       det_classes=det.class_ids,
+                       gt_classes=class_ids([names[int(c) - 1] if 1 <= c <= len(names) else str(int(c))
+                                             for c in item.class_ids], classes))
         frames.append(ef)
         if plots is not None and n < args.annotate:
             cv2.imwrite(str(plots / f"detections_{item.image.stem}.png"), _figure(roi, ef, item.image.name))
@@ -216,12 +230,14 @@ def main(args: argparse.Namespace) -> int:
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
     picks: list[FramePicks] = []
+    classes = list(detector.card.classes)
     try:
         if rec is not None:
             operating = configured.detector.score_threshold or detector.sure_score
-            frames, names, timings, picks = _recording_frames(args, rec, perception, rules, plots, operating)
+            frames, names, timings, picks = _recording_frames(args, rec, perception, rules, plots, operating,
+                                                              classes)
         else:
-            (frames, names), timings = _rbox_frames(args, detector, plots), StageTimes()
+            (frames, names), timings = _rbox_frames(args, detector, plots, classes), StageTimes()
     except (ModelError, RecordingError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -240,6 +256,8 @@ def main(args: argparse.Namespace) -> int:
         report["worst_position_errors"] = [{"frame": names[c.frame], "object": c.object, "score": round(c.score, 3),
                                             "position_error_mm": round(c.position_error_mm, 2)} for c in worst]
         report["picks"] = picks_block(picks, rules)
+    report["per_class"] = {name: class_block(e) for name, e in
+                           per_class(frames, dict(enumerate(classes, start=1))).items()}
     if timings:
         report["stages_ms_median"] = timings.median()
     write_report(args.json, report)
@@ -271,6 +289,11 @@ def main(args: argparse.Namespace) -> int:
               f"frames; first pick mean {_stat(first['position_error_mm']['mean'])} / max "
               f"{_stat(first['position_error_mm']['max'])} mm from a pen, {first['over_15_mm']} over 15 mm; all "
               f"{every['picks']} picks, {every['over_15_mm']} over 15 mm")
+    unknown = classes[len(detector.card.classes):]
+    if len(classes) > 1:
+        print("per class: " + "  ".join(f"{c}: AP11 0.5 {b['ap11']['0.5']:.3f} over {b['objects']} objects"
+                                        for c, b in report["per_class"].items())
+              + (f" ({', '.join(unknown)}: not a class of the model, counted as missed)" if unknown else ""))
     print(f"report: {args.json}" + (f"; plots: {plots}" if plots else ""))
     if args.update_card:
         path = card_path(detector.model_path)

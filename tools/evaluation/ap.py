@@ -122,6 +122,14 @@ class EvalFrame:
                 raise ValueError(f"{name}: {len(a)} rows, expected {rows[owner]} (one per {owner} box)")
             object.__setattr__(self, name, a)
 
+    def of_class(self, class_id: int) -> EvalFrame:
+        """The frame's detections and ground truth of one class only (the other fields kept row for row): AP and
+        pose errors over it are that class's, as matching never crosses classes."""
+        keep = {"det": self.det_classes == class_id, "gt": self.gt_classes == class_id}
+        values = {name: None if getattr(self, name) is None else getattr(self, name)[keep[owner]]
+                  for name, _, _, owner in _FIELDS}
+        return EvalFrame(**values)
+
 
 @dataclass(frozen=True)
 class FrameMatch:

@@ -146,6 +146,19 @@ def build_report(evaluation: Evaluation, *, model: str, pose_method: str) -> dic
     }
 
 
+def per_class(frames: Sequence[EvalFrame], names: Mapping[int, str]) -> dict[str, Evaluation]:
+    """Class name → the evaluation of that class's detections and objects alone, for every class of ``names``
+    (class id → name)."""
+    return {name: evaluate([f.of_class(c) for f in frames]) for c, name in names.items()}
+
+
+def class_block(evaluation: Evaluation) -> dict[str, Any]:
+    """One class's figures in the report's ``per_class``: the §3 keys that are not about the whole run."""
+    report = build_report(evaluation, model="", pose_method="")
+    return {k: report[k] for k in ("objects", "difficult", "detections", "ap11", "ap11_polygon_iou50", "pose")} | {
+        "never_found": {f"{t:.1f}": n for t, n in evaluation.never_found.items()}}
+
+
 def write_report(path: str | os.PathLike[str], report: Mapping[str, Any]) -> None:
     """Write the report JSON atomically, so an outside tool never reads half a file."""
     write_json_atomic(path, dict(report))
