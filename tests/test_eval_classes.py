@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from helpers.env import PROJECT_ROOT
 
+from daemon.detect.model_card import card_path, load_card
+from daemon.pose.sizes import PartSizes
 from tools.cli import main as cli
 from tools.eval_cmd import class_ids
 from tools.evaluation.ap import EvalFrame
@@ -92,3 +94,51 @@ def test_eval_of_a_mixed_bin_reports_each_class_and_counts_an_unknown_one_as_mis
     for t, ap in report["ap11"].items():
         assert ap == pytest.approx((pen["ap11"][t] + battery["ap11"][t]) / 2)
     assert "battery: not a class of the model, counted as missed" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def tiny_mixed(mixed_bin: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A width-8 model trained one epoch on the mixed bin (two classes), exported fp32 with both part specs."""
+    pytest.importorskip("torch", reason="the train extra (PyTorch) is not installed")
+    from tools.train.trainer import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("tiny-mixed")
+    best = train(TrainConfig(data=[str(mixed_bin)], out=str(root / "run"), width=8, epochs=1, batch_size=2,
+                             lr=3e-3, val_fraction=0.5, seed=1))
+    assert cli(["export", "--checkpoint", str(best), "--out", str(root / "tiny"),
+                "--part", str(PARTS / "pens.toml"), "--part", str(PARTS / "aa-cell.toml")]) == 0
+    return root / "tiny.onnx"
+
+
+def test_export_writes_each_classs_sizes_from_its_part_spec(tiny_mixed: Path) -> None:
+    card = load_card(card_path(tiny_mixed))
+    assert sorted(card.classes) == ["battery", "pen"]
+    # pens.toml: body 88-94 + cap 36-42 mm long, 13-16 mm thick; aa-cell.toml: 48.5-49.5 + 1 mm, 14-14.5 mm across
+    assert card.parts == {"pen": PartSizes(part_length_mm=130.0, part_thickness_mm=14.5, part_top_height_mm=14.5),
+                          "battery": PartSizes(part_length_mm=50.0, part_thickness_mm=14.25,
+                                               part_top_height_mm=14.25)}
+
+
+def test_export_refuses_a_spec_of_a_class_the_model_does_not_detect(tiny_mixed: Path, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    bolt = PARTS / "m8x40-hex-bolt.toml"
+    best = tiny_mixed.parent / "run" / "best.pt"
+    assert best.is_file()
+    assert cli(["export", "--checkpoint", str(best), "--out", str(tmp_path / "m"), "--part", str(bolt)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bolt}: part.class: 'bolt' is none of the model's classes" in err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_eval_on_a_two_class_model_reports_its_classes_in_the_cards_order(
+        tiny_mixed: Path, mixed_bin: Path, tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    assert cli(["eval", "--dataset", str(mixed_bin), "--json", str(out), "--model", str(tiny_mixed)]) == 0
+    report = json.loads(out.read_text())
+    classes = load_card(card_path(tiny_mixed)).classes
+    assert list(report["per_class"]) == classes
+    blocks = [report["per_class"][c] for c in classes]
+    assert sum(b["objects"] for b in blocks) == report["objects"]
+    assert sum(b["detections"] for b in blocks) == report["detections"]
+    for t, ap in report["ap11"].items():
+        assert ap == pytest.approx(np.mean([b["ap11"][t] for b in blocks]))

@@ -3,19 +3,23 @@
 int8 is calibrated on ROI crops of ``--calib`` (a recording or ``.rbox`` set). Writes ``OUT.onnx`` +
 ``OUT.json`` (fp32) and ``OUT.int8.onnx`` + ``OUT.int8.json``. With ``--rebox`` (a ``binpick train-rebox``
 checkpoint) also the second stage, ``OUT.rebox.onnx`` (fp32, used by both), named in both cards; without
-``--checkpoint`` it is added to the cards already at ``OUT``.
+``--checkpoint`` it is added to the cards already at ``OUT``. ``--part`` (the training data's part specs, one per
+class) writes each class's sizes into the cards' ``parts``, for the pose.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from daemon.config import ConfigError
 from daemon.detect.model_card import ModelError, ReboxCard, card_path, load_card, threshold_problem, write_card
+from daemon.pose.sizes import PartSizes
+from tools.synth.part_spec import PartSpec, load_part_specs
 
 UNSURE_NMS_IOU = 0.4
 """The NMS IoU below the operating threshold unless told (the shipped model's; docs/design.md)."""
@@ -29,6 +33,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calib", nargs="*", default=[], help="ROI data for int8 calibration (omit: fp32 only)")
     parser.add_argument("--calib-images", type=int, default=128, help="calibration images (default 128)")
     parser.add_argument("--name", help="model name in the card (default: the output file name)")
+    parser.add_argument("--part", action="append", default=[], metavar="FILE",
+                        help="a part spec of the training data (repeat per class): its class's sizes go into the "
+                             "card's parts, for the pose (default: none; [pose] in the configuration)")
     parser.add_argument("--score-threshold", type=float, default=0.5, help="operating confidence threshold")
     parser.add_argument("--nms-iou", type=float, default=0.3, help="rotated-NMS IoU threshold")
     parser.add_argument("--nms-iou-unsure", type=float,
@@ -43,6 +50,14 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.checkpoint is None and args.rebox is None:
         print("error: give --checkpoint, --rebox or both", file=sys.stderr)
+        return 2
+    if args.part and args.checkpoint is None:
+        print("error: --part describes the classes of a --checkpoint's model", file=sys.stderr)
+        return 2
+    try:
+        specs = load_part_specs(args.part)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     try:
         from tools.train.data import load_datasets
@@ -74,6 +89,11 @@ def main(args: argparse.Namespace) -> int:
 
     if args.checkpoint is None:
         return _add_rebox(out, export_rebox)
+    try:
+        parts = card_parts(specs, args.part, list(loaded["checkpoint"][1]["classes"]))
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     rebox = None
     if args.rebox:
         rebox = export_rebox()
@@ -84,7 +104,7 @@ def main(args: argparse.Namespace) -> int:
     fp32 = out.with_suffix(".onnx")
     export_onnx(model, fp32, size)
     common = {"score_threshold": args.score_threshold, "nms_iou": args.nms_iou, "nms_iou_unsure": unsure,
-              "rebox": rebox}
+              "rebox": rebox, "parts": parts}
     write_model(fp32, name=name, precision="fp32", meta=meta, **common)
     print(f"wrote {fp32} ({fp32.stat().st_size / 1e6:.1f} MB) and its card")
     if args.calib:
@@ -95,6 +115,19 @@ def main(args: argparse.Namespace) -> int:
         write_model(int8, name=f"{name}.int8", precision="int8", meta=meta, **common)
         print(f"wrote {int8} ({int8.stat().st_size / 1e6:.1f} MB) and its card")
     return 0
+
+
+def card_parts(specs: Sequence[PartSpec], files: Sequence[str | Path], classes: list[str]) -> dict[str, PartSizes]:
+    """The card's ``parts``: each spec's class → its sizes (:meth:`PartSpec.pose_sizes`); a spec whose class the
+    model does not detect, or a second spec of one class, is refused naming its file."""
+    parts: dict[str, PartSizes] = {}
+    for spec, file in zip(specs, files, strict=True):
+        if spec.cls not in classes:
+            raise ConfigError(file, "part.class", f"{spec.cls!r} is none of the model's classes ({', '.join(classes)})")
+        if spec.cls in parts:
+            raise ConfigError(file, "part.class", f"a second spec of class {spec.cls!r}: give one spec per class")
+        parts[spec.cls] = spec.pose_sizes()
+    return parts
 
 
 def _add_rebox(out: Path, export_rebox: Callable[[], ReboxCard]) -> int:

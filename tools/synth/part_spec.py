@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from daemon.config import ConfigError, from_mapping, read_toml
 from daemon.constraints import Between, FieldError, Positive
+from daemon.pose.sizes import PartSizes
 
 Shape = Literal["flat_bar", "cylinder", "capsule", "box", "hex_prism", "l_profile"]
 SHAPES: tuple[str, ...] = get_args(Shape)
@@ -122,6 +123,15 @@ class PartSpec:
         """The mean height of the body lying flat (for a hexagon on a face: its width across flats)."""
         r = self.thickness_mm if self.thickness_mm is not None else self.width_mm
         return (r[0] + r[1]) / 2
+
+    def pose_sizes(self) -> PartSizes:
+        """The sizes the pose measures this part with (a model card's ``parts`` entry): the mean whole length, cap
+        included, and the body's mean height lying flat as its thickness and resting top. No grasp offset: the
+        detector cannot tell the cap's end from the other (:mod:`daemon.pose.sizes`)."""
+        cap = (self.cap.length_mm[0] + self.cap.length_mm[1]) / 2 if self.cap else 0.0
+        height = round(self.mean_height_mm, 3)
+        return PartSizes(part_length_mm=round((self.length_mm[0] + self.length_mm[1]) / 2 + cap, 3),
+                         part_thickness_mm=height, part_top_height_mm=height)
 
 
 def _as_ranges(table: Any) -> Any:

@@ -24,6 +24,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from daemon.detect.model_card import INPUT_LAYOUTS, ModelCard, ReboxCard, card_path, sha256_file, write_card
 from daemon.detect.priors import PriorConfig
+from daemon.pose.sizes import PartSizes
 from tools.train.data import RoiSample, to_tensor_layout, training_families
 from tools.train.network import DRBoxNet
 from tools.train.rebox import ReboxNet, checkpoint_card
@@ -105,8 +106,10 @@ def write_rebox(model: ReboxNet, meta: dict[str, Any], path: Path) -> ReboxCard:
 
 
 def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], score_threshold: float,
-                nms_iou: float, nms_iou_unsure: float | None = None, rebox: ReboxCard | None = None) -> ModelCard:
-    """Write the card of an exported ONNX file (sha256 of the file as written)."""
+                nms_iou: float, nms_iou_unsure: float | None = None, rebox: ReboxCard | None = None,
+                parts: dict[str, PartSizes] | None = None) -> ModelCard:
+    """Write the card of an exported ONNX file (sha256 of the file as written), with each class's part sizes
+    (``parts``: class name → sizes, optional)."""
     cfg = meta["config"]
     channels = int(meta["in_channels"])
     families = training_families(cfg["data"])
@@ -123,7 +126,7 @@ def write_model(path: Path, *, name: str, precision: str, meta: dict[str, Any], 
                   **({"families": families} if families is not None else {}),
                   "train_minutes": round(float(meta.get("train_seconds", 0.0)) / 60, 1),
                   "history_last": meta["history"][-1] if meta["history"] else {}},
-        rebox=rebox,
+        rebox=rebox, parts=dict(parts or {}),
     )
     write_card(card, card_path(path))
     return card
