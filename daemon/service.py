@@ -413,6 +413,7 @@ class _StatusView:
                 "camera": {"backend": s.config.camera.backend, "connected": s.grabber.connected,
                            "last_error": s.grabber.last_error},
                 "markers": markers, "model": s.detector.model_path.name,
+                "classes": [{"id": k, "name": n} for k, n in enumerate(s.detector.card.classes, start=1)],
                 "publishers": {p.name: {"connected": p.link_problem() is None, "faults": p.faults}
                                for p in s.publishers},
                 "uptime_s": round(time.monotonic() - s.started, 1), "version": __version__, "pid": os.getpid()}

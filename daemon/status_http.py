@@ -8,7 +8,8 @@ and why, timings; it polls the API each second), ``/api/status``, ``/api/targets
 (``rank`` 0 is the next pick), then the objects that are not pickable. Each object carries ``pickable`` (bool),
 ``reason`` (null, or why it is not pickable: ``score``, ``clearance``, ``near_wall``… see
 :class:`daemon.reasons.Reason`) and ``reason_code`` (0, or that reason's code as on Modbus); a not-pickable
-object's ``rank`` is null. Filter on ``pickable`` to get the targets alone. ``tilt_deg`` is how steeply the part's
+object's ``rank`` is null. ``class_id`` is the id Modbus and RTDE carry; ``/api/status`` ``classes`` lists every id
+with its class name. Filter on ``pickable`` to get the targets alone. ``tilt_deg`` is how steeply the part's
 axis rises along ``yaw_deg``'s direction; ``tilt_low_confidence`` is true where the depth cannot say (the tilt is
 then 0).
 Only GET and HEAD are answered (405 otherwise). Binds to loopback unless told otherwise; stdlib only.
@@ -78,7 +79,8 @@ class StatusSource(Protocol):
 
     def status(self) -> dict[str, Any]:
         """JSON-able: state, state_code, healthy (``State.healthy``), level (``State.level``: ok / warn / fault),
-        message, cycle, fps, timings_ms, faults, camera, markers, model, uptime_s…"""
+        message, cycle, fps, timings_ms, faults, camera, markers, model, classes (the model's class ids, as Modbus and
+        RTDE give them, with their names), uptime_s…"""
         ...
 
     def targets(self) -> list[dict[str, Any]]:

@@ -94,7 +94,7 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     proc = start(write_config(tmp_path_factory.mktemp("run"), scene, port,
                               f"[modbus]\nenabled = true\nport = {modbus_port}\n"))
     try:
-        wait_for(proc, port, "ready")
+        status = wait_for(proc, port, "ready")
         targets = [t for t in get_json(port, "/api/targets") if t["pickable"]]  # type: ignore[union-attr,index]
         time.sleep(0.3)  # a cycle later the first target is on the registers too
         client = ModbusTcpClient("127.0.0.1", port=modbus_port, timeout=2)
@@ -123,7 +123,7 @@ def daemon_run(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
         pairs.append((float(np.linalg.norm(np.subtract(t["position_mm"], best.position_mm))), min(d, 180 - d)))
     return {"code": code, "stopped_in": stopped_in, "stderr": err, "pairs": pairs, "snapshot": snapshot_type,
             "page": page, "registers": reg.decode_block(registers), "mbpoll": mbpoll_out, "truth": truth,
-            "targets": targets}
+            "targets": targets, "status": status}
 
 
 def test_the_plc_reads_a_true_target_over_modbus(daemon_run: dict) -> None:
@@ -133,6 +133,15 @@ def test_the_plc_reads_a_true_target_over_modbus(daemon_run: dict) -> None:
     position = (r["target_x"], r["target_y"], r["target_h"])
     err = min(np.linalg.norm(np.subtract(position, o.position_mm)) for o in daemon_run["truth"])
     assert err <= 5.0, (position, err)
+
+
+def test_the_plcs_class_id_is_the_cards_class_listed_on_the_status_api(daemon_run: dict) -> None:
+    """The class id on Modbus numbers the model card's classes from 1; /api/status names each id, and
+    /api/targets gives each target's id and name."""
+    names = {c["id"]: c["name"] for c in daemon_run["status"]["classes"]}
+    assert names == {1: "pen"}  # the shipped model's card: classes ["pen"]
+    assert daemon_run["registers"]["target_class"] in names
+    assert daemon_run["targets"] and all(names[t["class_id"]] == t["class"] for t in daemon_run["targets"])
 
 
 def test_every_target_carries_its_tilt_in_the_api_and_on_modbus(daemon_run: dict) -> None:

@@ -16,15 +16,22 @@ from helpers.rtde_emulator import Emulator
 
 from daemon.calibration import RobotTransform
 from daemon.config import RtdeConfig
-from daemon.publish.rtde import FLAG_REGISTER, FLAG_TILT_UNSURE, POSE_REGISTERS, SEQ_REGISTER, RtdePublisher
+from daemon.publish.rtde import (
+    CLASS_REGISTER,
+    FLAG_REGISTER,
+    FLAG_TILT_UNSURE,
+    POSE_REGISTERS,
+    SEQ_REGISTER,
+    RtdePublisher,
+)
 from daemon.states import State
 
 pytestmark = pytest.mark.timeout(60)
 IDENTITY = RobotTransform(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), (100.0, -50.0, 0.0))
 
 
-def cycle(n: int, *positions: tuple[float, float, float]) -> SimpleNamespace:
-    targets = [SimpleNamespace(rank=k, class_id=1, position_mm=p, yaw_deg=30.0, score=0.9, low_confidence=False,
+def cycle(n: int, *positions: tuple[float, float, float], class_id: int = 1) -> SimpleNamespace:
+    targets = [SimpleNamespace(rank=k, class_id=class_id, position_mm=p, yaw_deg=30.0, score=0.9, low_confidence=False,
                                tilt_deg=0.0, tilt_low_confidence=False)
                for k, p in enumerate(positions)]
     return SimpleNamespace(state=State.READY, message="", targets=targets, number=n)
@@ -61,6 +68,19 @@ def test_one_target_per_ack_with_the_sequence_written_last(ur_rtde: None, tmp_pa
         publish_until(pub, make, lambda: emu.control.state()["inputs"]["input_int_register_46"] != seq)
         second = emu.control.state()["inputs"]
         assert second["input_double_register_42"] == pytest.approx(0.4)  # the other pen
+    finally:
+        pub.stop()
+        emu.stop()
+
+
+def test_the_targets_class_id_is_on_its_register(ur_rtde: None, tmp_path: Path) -> None:
+    """A model's second class (id 2, ``classes[1]`` of its card) reaches the robot as input int 42."""
+    emu = Emulator("127.0.0.5", tmp_path / "state.json")
+    pub = RtdePublisher(RtdeConfig(enabled=True, host="127.0.0.5", restart_s=0.2), IDENTITY)
+    try:
+        make = lambda n: cycle(n, (200.0, 100.0, 20.0), class_id=2)  # noqa: E731
+        publish_until(pub, make, lambda: emu.control.state()["inputs"].get(f"input_int_register_{SEQ_REGISTER}", 0))
+        assert emu.control.state()["inputs"][f"input_int_register_{CLASS_REGISTER}"] == 2
     finally:
         pub.stop()
         emu.stop()

@@ -62,7 +62,8 @@ MAP_V1: tuple[Field, ...] = (
     Field("target_seq", 12, "uint16", "r", "Sequence number of the target record; 0 = no target (skips 0)."),
     Field("target_status", 13, "uint16", "r", "0 = none, 1 = offered (waiting for ack), 2 = acknowledged."),
     Field("target_age", 14, "uint32", "r", "Time since the target was published.", unit="ms"),
-    Field("target_class", 16, "uint16", "r", "Class id of the target."),
+    Field("target_class", 16, "uint16", "r", "Class id of the target: 1 = the model card's first class, 2 = its "
+          "second…; `/api/status` lists each id with its class name."),
     Field("target_rank", 17, "uint16", "r", "Rank of the target in its cycle (0 = first choice)."),
     Field("target_x", 18, "int32", "r", "Target x in the board frame.", scale=10, unit="0.1 mm"),
     Field("target_y", 20, "int32", "r", "Target y in the board frame.", scale=10, unit="0.1 mm"),
