@@ -92,6 +92,30 @@ def test_each_box_is_measured_with_its_own_thickness_and_floor_height() -> None:
     assert one == thick
 
 
+def _rbox_mm(x0: float, x1: float, y: float, width: float) -> list[float]:
+    """An ROI box (px) along board x from ``x0`` to ``x1`` mm, centred on ``y``, ``width`` mm wide."""
+    px = 300 / 550
+    return [(x0 + x1) / 2 * px, y * px, (x1 - x0) * px, width * px, 0.0]
+
+
+def test_a_part_whose_end_lies_under_another_is_placed_by_its_own_classs_length() -> None:
+    """Two parts 14 mm thick, each seen from x = 200 mm to where a higher part (40 mm) lies across its other end,
+    each box drawn 50 mm long from 190 mm: a part's middle lies half its own class's length from the end seen
+    (50 mm: at 225, 80 mm: at 240), both in one call."""
+    depth = np.full((480, 640), 800, np.uint16)
+    boxes = []
+    for y in (150.0, 400.0):
+        part, over = _rbox_mm(200, 250, y, 14), _rbox_mm(245, 285, y, 60)
+        for b, h in ((part, 14), (over, 40)):  # the table-plane outline of each, the upper one painted last
+            cv2.fillConvexPoly(depth, np.rint(outlines_px(_h_inv(), np.array([b]))[0]).astype(np.int32), 800 - h)
+        boxes += [_rbox_mm(190, 240, y, 14), over]
+    short, _, long, _ = metric_poses(np.array(boxes), _h_inv(), depth, K, POSE, fallback_height_mm=5.0,
+                                     part_thickness_mm=[14.0, 10.0, 14.0, 10.0],
+                                     part_length_mm=[50.0, 130.0, 80.0, 130.0])
+    assert not short.low_confidence and short.position_mm[0] == pytest.approx(225.0, abs=1.0)
+    assert not long.low_confidence and long.position_mm[0] == pytest.approx(240.0, abs=1.0)
+
+
 def test_a_size_per_box_must_give_one_for_every_box() -> None:
     boxes = np.tile([150.0, 150.0, 30.0, 10.0, 0.0], (2, 1))
     with pytest.raises(ValueError, match=r"one size or 2 \(one per box\)"):
