@@ -31,7 +31,7 @@ from daemon.constraints import (
     Score,
 )
 from daemon.picking import PickRules
-from daemon.pose.sizes import ClassSizes, PartSizes
+from daemon.pose.sizes import PartSizes
 from daemon.pose.tuning import PART_LENGTH_MM, PART_THICKNESS_MM, PoseTuning
 from daemon.publish.config import ModbusConfig
 
@@ -157,10 +157,6 @@ class PoseConfig:
     """``[pose.classes.<class>]``: the sizes of the model's class of that name (the keys above and
     ``grasp_offset_mm``, each optional), over the model card's ``parts`` and then the numbers above
     (:mod:`daemon.pose.sizes`)."""
-
-    def sizes(self) -> ClassSizes:
-        """The sizes of a class no table names: ``[pose]``'s numbers, grasped at the middle."""
-        return ClassSizes(self.part_length_mm, self.part_thickness_mm, self.part_top_height_mm)
 
 
 @dataclass(frozen=True)

@@ -117,7 +117,8 @@ class Perception:
                    part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
                    drift_px=config.calibration.drift_px,
                    tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning),
-                   sizes=class_sizes(detector.card.classes, detector.card.parts, p.classes, p.sizes()))
+                   sizes=class_sizes(detector.card.classes, detector.card.parts, p.classes,
+                                     ClassSizes(p.part_length_mm, p.part_thickness_mm, p.part_top_height_mm)))
 
     def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None
                 ) -> PerceptionResult:
