@@ -1,13 +1,17 @@
 """Train a DRBox-v2 detector on recordings and/or ``.rbox`` image sets (``binpick train``; needs ``[train]``).
 
 Shows a progress bar per epoch, validates every epoch (loss, AP11 at ArIoU 0.5/0.7), writes checkpoints
-(``last.pt``, ``best.pt``), ``history.json`` and ``learning_curves.png`` into ``--out``.
+(``last.pt``, ``best.pt``), ``history.json`` and ``learning_curves.png`` into ``--out``. ``--finetune`` continues
+from a checkpoint's weights and model with a fresh schedule; ``--loo`` adds leave-one-frame-out figures on a
+recording of a few labelled real frames.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
+from pathlib import Path
 
 from tools.cli import command_line, int_at_least, prior_sizes, probability
 from tools.train.data import MIN_VISIBLE
@@ -21,7 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=32, help="channel width of the compact backbone")
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr", type=float, help="peak learning rate (default 1e-3; 3e-4 with --finetune)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int_at_least(1), default=2, help="PyTorch threads")
     parser.add_argument("--angle-step", type=float, default=20.0, help="prior angle step in degrees")
@@ -45,12 +49,22 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="run the network's forward pass in bfloat16: faster on CPUs with AVX-512 BF16 or AMX, "
                              "about 10x slower on others (emulated; docs/train-your-own-parts.md)")
     parser.add_argument("--resume", help="continue from a checkpoint (last.pt)")
+    parser.add_argument("--finetune", metavar="CHECKPOINT",
+                        help="fine-tune a trained checkpoint (runs/.../last.pt): its weights, priors, backbone, "
+                             "channels and classes, a fresh schedule of --epochs at --lr")
+    parser.add_argument("--repeat-real", type=int_at_least(1), default=1, metavar="N",
+                        help="train each recorded (not generated) frame of --data N times per epoch (default 1)")
+    parser.add_argument("--loo", metavar="RECORDING",
+                        help="a recording of labelled real frames: first fine-tune once per frame on the others "
+                             "(+ --data) and evaluate on it (leave-one-frame-out: printed, OUT/loo.json), then "
+                             "train the model in --out on --data and all of it")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         from daemon.detect.priors import PriorConfig
-        from tools.train.trainer import TrainConfig, train
+        from tools.train.loo import labelled_frames, leave_one_out, summary_lines
+        from tools.train.trainer import FINETUNE_LR, CheckpointMismatch, TrainConfig, train
     except ImportError as e:
         print(f"error: training needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
         return 1
@@ -58,17 +72,34 @@ def main(args: argparse.Namespace) -> int:
         print(f"error: --background-below must lie in 0 .. --min-visible ({args.min_visible}), got "
               f"{args.background_below}", file=sys.stderr)
         return 2
+    if args.finetune and args.resume:
+        print("error: --finetune starts a fresh schedule from a checkpoint, --resume continues one: give one",
+              file=sys.stderr)
+        return 2
+    if args.loo and len(frames := labelled_frames(Path(args.loo))) < 2:
+        print(f"error: --loo {args.loo}: {len(frames)} labelled frame(s); leaving one out needs at least 2, one to "
+              "hold out and the others to fine-tune on (label more frames with binpick label)", file=sys.stderr)
+        return 2
+    lr = args.lr if args.lr is not None else FINETUNE_LR if args.finetune else 1e-3
     priors = (PriorConfig.shipped(args.angle_step) if args.priors is None
               else PriorConfig(sizes=tuple(args.priors), angle_step_deg=args.angle_step))
     cfg = TrainConfig(data=args.data, val=args.val, out=args.out, backbone=args.backbone, width=args.width,
                       priors=priors, epochs=args.epochs, batch_size=args.batch_size,
-                      lr=args.lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
+                      lr=lr, seed=args.seed, threads=args.threads, max_minutes=args.max_minutes,
                       min_visible=args.min_visible, background_below=args.background_below,
                       height_channel=args.height_channel, quality_focal=args.quality_focal,
                       colour_dropout=args.colour_dropout,
-                      bf16=args.bf16, command=command_line("train"))
+                      bf16=args.bf16, finetune=args.finetune or "", repeat_real=args.repeat_real,
+                      command=command_line("train"))
     try:
+        if args.loo:
+            for line in summary_lines(leave_one_out(cfg, Path(args.loo))):
+                print(f"leave-one-frame-out {line}")
+            cfg = replace(cfg, data=[*cfg.data, args.loo])
         train(cfg, resume=args.resume)
+    except CheckpointMismatch as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -44,6 +44,8 @@ class RoiSample:
     """Share of each object's silhouette in view (1 where the labels do not say, as in ``.rbox`` sets)."""
     height: np.ndarray | None = None
     """Height above the board (S, S) float32 mm (:func:`roi_height_map`), loaded for height-channel models."""
+    real: bool = False
+    """A recorded frame (no ``synthetic`` block in its JSON), not a generated one: what ``--repeat-real`` repeats."""
 
 
 def load_recording(path: Path, size: int, class_names: list[str], with_height: bool = False) -> list[RoiSample]:
@@ -60,6 +62,7 @@ def load_recording(path: Path, size: int, class_names: list[str], with_height: b
         view = locate_roi(detector, frame.color, frame.K, rec.info.camera.dist, size)
         if view is None or (with_height and view.pose is None):
             continue
+        real = rec.read_meta(i).get("synthetic") is None
         for o in frame.objects:
             if o.class_name not in class_names:
                 class_names.append(o.class_name)
@@ -68,8 +71,15 @@ def load_recording(path: Path, size: int, class_names: list[str], with_height: b
                              np.array([class_names.index(o.class_name) + 1 for o in frame.objects], np.int64),
                              np.array([o.difficult for o in frame.objects], bool), f"{path}#{i}",
                              np.array([o.visible_fraction for o in frame.objects], np.float64),
-                             roi_height_map(frame.depth, view.H, frame.K, view.pose, size) if with_height else None))
+                             roi_height_map(frame.depth, view.H, frame.K, view.pose, size) if with_height else None,
+                             real))
     return out
+
+
+def repeat_real(samples: list[RoiSample], times: int) -> list[RoiSample]:
+    """The samples with each recorded (real) frame ``times`` times: a handful of real frames weighs as much in
+    an epoch as ``times`` as many, beside hundreds of generated ones."""
+    return [s for s in samples for _ in range(times if s.real else 1)]
 
 
 def load_rbox_images(path: Path, size: int, class_names: list[str]) -> list[RoiSample]:

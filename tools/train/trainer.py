@@ -2,13 +2,15 @@
 
 Checkpoints (``last.pt`` every epoch, ``best.pt`` at the best validation AP) are written atomically and hold
 everything needed to resume or export: weights, optimiser, history, classes, priors, and the command line.
+A fine-tune starts from another checkpoint's weights and model (priors, backbone, channels, classes) with a
+schedule of its own.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,7 @@ from daemon.detect.postprocess import postprocess
 from daemon.detect.priors import PriorConfig, make_priors
 from tools.evaluation.ap import EvalFrame, average_precision
 from tools.plots import line_plot
-from tools.train.data import MIN_VISIBLE, RoiSample, batches, load_datasets, to_tensor_layout
+from tools.train.data import MIN_VISIBLE, RoiSample, batches, load_datasets, repeat_real, to_tensor_layout
 from tools.train.loss import box_quality, multibox_loss
 from tools.train.network import DRBoxNet, count_macs
 
@@ -60,7 +62,22 @@ class TrainConfig:
     bf16: bool = False
     """Run the network's forward pass in bfloat16 (CPU autocast): faster steps on CPUs with AVX-512 BF16 or AMX;
     the weights, the losses and the exported model stay float32."""
+    finetune: str = ""
+    """A checkpoint to fine-tune: its weights and model (priors, backbone, width, channels, classes) replace
+    this configuration's, the optimiser and the schedule start afresh."""
+    repeat_real: int = 1
+    """Each recorded (not generated) training frame this many times per epoch."""
     command: str = ""
+
+
+FINETUNE_LR = 3e-4
+"""The default peak learning rate of a fine-tune: a third of a training's, so that a few real frames adjust the
+weights rather than overwrite what the generated data taught."""
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint to fine-tune cannot take the data: a class it does not detect, or no depth for its height
+    channel."""
 
 
 @dataclass
@@ -157,20 +174,33 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     if cfg.colour_dropout > 0 and not cfg.height_channel:
         raise ValueError("--colour-dropout needs --height-channel: a colour-blind image without height shows "
                          "nothing to find")
+    if cfg.repeat_real < 1:
+        raise ValueError(f"--repeat-real must be at least 1, got {cfg.repeat_real}")
+    base = fine_tune_base(cfg) if cfg.finetune else None
+    if base is not None:
+        cfg = base_model_config(cfg, base)
     torch.set_num_threads(cfg.threads)
     rng = _seed_all(cfg.seed)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     size = cfg.priors.image_size
-    samples, classes = load_datasets([Path(p) for p in cfg.data], size, with_height=cfg.height_channel)
+    known = list(base["classes"]) if base is not None else None
+    samples, classes = load_datasets([Path(p) for p in cfg.data], size, known, with_height=cfg.height_channel)
     if cfg.val:
         train_set = samples
         val_set, classes = load_datasets([Path(p) for p in cfg.val], size, classes, with_height=cfg.height_channel)
     else:
         train_set, val_set = split(samples, cfg.val_fraction, rng)
+    if known is not None and classes != known:
+        raise CheckpointMismatch(f"--finetune {cfg.finetune}: its model detects {', '.join(known)}; the data also "
+                                 f"labels {', '.join(classes[len(known):])}: fine-tune a model that detects every "
+                                 "class of the data, or train one afresh")
+    train_set = repeat_real(train_set, cfg.repeat_real)
+    out = Path(cfg.out)  # made once the data is known to fit: a refused run leaves nothing behind
+    out.mkdir(parents=True, exist_ok=True)
     priors = make_priors(cfg.priors)
     per_level = [len(level) * len(cfg.priors.angles()) for level in cfg.priors.sizes]
     model = DRBoxNet(per_level, len(classes), cfg.backbone, cfg.width, 4 if cfg.height_channel else 3)
+    if base is not None:
+        model.load_state_dict(base["model"])
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     steps_per_epoch = (len(train_set) + cfg.batch_size - 1) // cfg.batch_size
@@ -187,7 +217,8 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
         start_epoch, best_ap = ck["epoch"] + 1, ck["best_ap"]
         rng = np.random.default_rng([cfg.seed, start_epoch])
     gflops = 2 * count_macs(model, size) / 1e9
-    print(f"training {cfg.backbone} ({gflops:.2f} GFLOP, {sum(p.numel() for p in model.parameters()):,} weights) "
+    what = f"fine-tuning {cfg.finetune}:" if base is not None else "training"
+    print(f"{what} {cfg.backbone} ({gflops:.2f} GFLOP, {sum(p.numel() for p in model.parameters()):,} weights) "
           f"on {len(train_set)} ROI images, validating on {len(val_set)}; {len(priors):,} priors; "
           f"classes {classes}")
     began = time.monotonic()
@@ -235,6 +266,36 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             break
     print(f"trained in {(time.monotonic() - began) / 60:.1f} min; best checkpoint {out / 'best.pt'}")
     return out / "best.pt"
+
+
+def fine_tune_base(cfg: TrainConfig) -> dict[str, Any]:
+    """The checkpoint ``cfg.finetune``, refused (:class:`CheckpointMismatch`) if its channels do not fit the
+    configuration's data: a height-channel model needs recordings' depth, a colour-only one was not asked."""
+    if not Path(cfg.finetune).is_file():
+        raise CheckpointMismatch(f"--finetune {cfg.finetune}: checkpoint not found")
+    try:
+        base = torch.load(cfg.finetune, weights_only=False, map_location="cpu")
+        channels = int(base.get("in_channels", 3))
+    except Exception as e:  # torch.load fails in many ways on a file that is not a checkpoint
+        raise CheckpointMismatch(f"--finetune {cfg.finetune}: not a readable training checkpoint "
+                                 f"({type(e).__name__}: {e})") from e
+    if missing := [k for k in ("model", "classes", "priors", "backbone", "width") if k not in base]:
+        raise CheckpointMismatch(f"--finetune {cfg.finetune}: not a training checkpoint (no {', '.join(missing)})")
+    if cfg.height_channel and channels == 3:
+        raise CheckpointMismatch(f"--finetune {cfg.finetune}: its model takes colour only (3 channels); "
+                                 "--height-channel asks for 4")
+    if channels == 4:
+        for p in [*cfg.data, *cfg.val]:
+            if not (Path(p) / "recording.json").is_file():
+                raise CheckpointMismatch(f"--finetune {cfg.finetune}: its model takes the height channel, and {p} "
+                                         "is no recording: it has no depth")
+    return base
+
+
+def base_model_config(cfg: TrainConfig, base: dict[str, Any]) -> TrainConfig:
+    """The configuration with the fine-tuned checkpoint's model: priors, backbone, width and channels."""
+    return replace(cfg, priors=PriorConfig(**base["priors"]), backbone=base["backbone"], width=int(base["width"]),
+                   height_channel=int(base.get("in_channels", 3)) == 4)
 
 
 def load_checkpoint(path: str | Path) -> tuple[DRBoxNet, dict[str, Any]]:
