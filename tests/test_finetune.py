@@ -111,9 +111,12 @@ def test_leave_one_out_on_a_single_frame_says_there_is_nothing_to_train_on(
 def test_leave_one_out_holds_out_each_frame_and_reports_it(
         base: Path, generated: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    """Three generated frames stand in for real ones: three folds, each evaluated on its own frame."""
+    """Three generated frames stand in for real ones: three folds, each evaluated on its own frame and trained on
+    the others, never on the whole recording even where --data names it too."""
+    real = tmp_path / "real"
+    copy_unlabelled(generated, real, frames=())
     run = tmp_path / "run"
-    assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), "--loo", str(generated),
+    assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), str(real), "--loo", str(real),
                   "--epochs", "1", "--out", str(run)) == 0
     summary = json.loads((run / "loo.json").read_text())
     assert [f["frame"] for f in summary["folds"]] == [0, 1, 2] and summary["frames"] == 3
@@ -121,13 +124,15 @@ def test_leave_one_out_holds_out_each_frame_and_reports_it(
         report = json.loads((run / "loo" / f"frame_{f['frame']:06d}" / "eval.json").read_text())
         assert report["frames"] == 1 and f["objects"] == report["objects"] > 0
         assert f["ap11_50"] == report["ap11"]["0.5"]
-        train_copy = run / "loo" / f"frame_{f['frame']:06d}" / "train" / "frames" / f"{f['frame']:06d}.json"
-        assert "objects" not in json.loads(train_copy.read_text())  # the held-out frame is not trained on
+        fold = run / "loo" / f"frame_{f['frame']:06d}"
+        assert "objects" not in json.loads((fold / "train" / "frames" / f"{f['frame']:06d}.json").read_text())
+        trained_on = torch.load(fold / "run" / "last.pt", weights_only=False)["config"]["data"]
+        assert trained_on == [str(generated), str(fold / "train")]  # the held-out frame is not trained on
     assert summary["mean"]["ap11_50"] == pytest.approx(sum(f["ap11_50"] for f in summary["folds"]) / 3)
     out = capsys.readouterr().out
     assert "leave-one-frame-out frame 2 (" in out and "leave-one-frame-out mean over 3 held-out frames" in out
     final = torch.load(run / "last.pt", weights_only=False)["config"]
-    assert final["data"] == [str(generated), str(generated)]  # the model in --out trains on every frame
+    assert final["data"] == [str(generated), str(real)]  # the model in --out trains on every frame, once
 
 
 def test_the_whole_loop_on_the_real_frame(base: Path, generated: Path, real_scene: Path, tmp_path: Path,

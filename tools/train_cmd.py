@@ -57,13 +57,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loo", metavar="RECORDING",
                         help="a recording of labelled real frames: first fine-tune once per frame on the others "
                              "(+ --data) and evaluate on it (leave-one-frame-out: printed, OUT/loo.json), then "
-                             "train the model in --out on --data and all of it")
+                             "train the model in --out on --data and all of it (whether or not --data names it)")
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         from daemon.detect.priors import PriorConfig
-        from tools.train.loo import labelled_frames, leave_one_out, summary_lines
+        from tools.train.loo import labelled_frames, leave_one_out, summary_lines, without
         from tools.train.trainer import FINETUNE_LR, CheckpointMismatch, TrainConfig, train
     except ImportError as e:
         print(f"error: training needs the train extra (pip install '.[train]'): {e}", file=sys.stderr)
@@ -95,7 +95,7 @@ def main(args: argparse.Namespace) -> int:
         if args.loo:
             for line in summary_lines(leave_one_out(cfg, Path(args.loo))):
                 print(f"leave-one-frame-out {line}")
-            cfg = replace(cfg, data=[*cfg.data, args.loo])
+            cfg = replace(cfg, data=[*without(cfg.data, Path(args.loo)), args.loo])
         train(cfg, resume=args.resume)
     except CheckpointMismatch as e:
         print(f"error: {e}", file=sys.stderr)

@@ -41,6 +41,11 @@ def copy_labelled(recording: Path, dst: Path, keep: set[int]) -> Path:
     return dst
 
 
+def without(paths: list[str], recording: Path) -> list[str]:
+    """``paths`` less any that is ``recording``: its frames are the folds' to hold out, never trained on whole."""
+    return [p for p in paths if Path(p).resolve() != recording.resolve()]
+
+
 def _figures(report: dict[str, Any]) -> dict[str, Any]:
     """What a fold reports: its objects, AP11 at ArIoU 0.5 and 0.7, the mean position error (null: none matched)."""
     return {"objects": report["objects"], "ap11_50": report["ap11"]["0.5"], "ap11_70": report["ap11"]["0.7"],
@@ -62,6 +67,7 @@ def leave_one_out(cfg: TrainConfig, real: Path) -> dict[str, Any]:
         raise ValueError(f"--loo {real}: {len(frames)} labelled frame(s); leaving one out needs at least 2, one to "
                          "hold out and the others to fine-tune on (label more frames with binpick label)")
     folds = []
+    others = without(cfg.data, real)
     for i in frames:
         root = Path(cfg.out) / "loo" / f"frame_{i:06d}"
         if root.exists():
@@ -69,7 +75,7 @@ def leave_one_out(cfg: TrainConfig, real: Path) -> dict[str, Any]:
         train_rec = copy_labelled(real, root / "train", set(frames) - {i})
         held_out = copy_labelled(real, root / "held_out", {i})
         print(f"leave-one-frame-out: holding out frame {i} of {real}", flush=True)
-        run = train(replace(cfg, data=[*cfg.data, str(train_rec)], val=[str(held_out)], out=str(root / "run")))
+        run = train(replace(cfg, data=[*others, str(train_rec)], val=[str(held_out)], out=str(root / "run")))
         model, meta = load_checkpoint(run.parent / "last.pt")
         onnx = root / "model.onnx"
         export_onnx(model, onnx, int(meta["priors"]["image_size"]))
