@@ -70,6 +70,13 @@ def test_the_default_learning_rate_of_a_finetune_is_lower(base: Path, generated:
     assert torch.load(tmp_path / "last.pt", weights_only=False)["config"]["lr"] == 3e-4
 
 
+def test_colour_dropout_takes_the_height_channel_of_the_checkpoint(base: Path, generated: Path, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), "--val", str(generated),
+                  "--colour-dropout", "0.5", "--epochs", "1", "--out", str(tmp_path)) == 0
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["config"]["colour_dropout"] == 0.5
+
+
 def _relabelled(src: Path, dst: Path, cls: str) -> Path:
     copy_unlabelled(src, dst, frames=())
     for path in (dst / "frames").glob("*.json"):
@@ -105,6 +112,9 @@ def test_leave_one_out_on_a_single_frame_says_there_is_nothing_to_train_on(
     assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), "--loo", str(real_scene),
                   "--out", str(tmp_path / "run")) == 2
     assert "1 labelled frame(s); leaving one out needs at least 2" in capsys.readouterr().err
+    assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), "--loo", str(tmp_path / "none"),
+                  "--out", str(tmp_path / "run")) == 2
+    assert f"--loo {tmp_path / 'none'}" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

@@ -63,6 +63,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         from daemon.detect.priors import PriorConfig
+        from daemon.recording import RecordingError
         from tools.train.loo import labelled_frames, leave_one_out, summary_lines, without
         from tools.train.trainer import FINETUNE_LR, CheckpointMismatch, TrainConfig, train
     except ImportError as e:
@@ -76,7 +77,12 @@ def main(args: argparse.Namespace) -> int:
         print("error: --finetune starts a fresh schedule from a checkpoint, --resume continues one: give one",
               file=sys.stderr)
         return 2
-    if args.loo and len(frames := labelled_frames(Path(args.loo))) < 2:
+    try:
+        frames = labelled_frames(Path(args.loo)) if args.loo else []
+    except RecordingError as e:
+        print(f"error: --loo {e}", file=sys.stderr)
+        return 2
+    if args.loo and len(frames) < 2:
         print(f"error: --loo {args.loo}: {len(frames)} labelled frame(s); leaving one out needs at least 2, one to "
               "hold out and the others to fine-tune on (label more frames with binpick label)", file=sys.stderr)
         return 2

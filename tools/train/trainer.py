@@ -169,6 +169,9 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
 
 def train(cfg: TrainConfig, resume: str | None = None) -> Path:
     """Train; returns the path of the best checkpoint."""
+    base = fine_tune_base(cfg) if cfg.finetune else None
+    if base is not None:
+        cfg = base_model_config(cfg, base)
     if not 0.0 <= cfg.colour_dropout <= 1.0:
         raise ValueError(f"--colour-dropout must lie in 0 .. 1, got {cfg.colour_dropout}")
     if cfg.colour_dropout > 0 and not cfg.height_channel:
@@ -176,9 +179,6 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
                          "nothing to find")
     if cfg.repeat_real < 1:
         raise ValueError(f"--repeat-real must be at least 1, got {cfg.repeat_real}")
-    base = fine_tune_base(cfg) if cfg.finetune else None
-    if base is not None:
-        cfg = base_model_config(cfg, base)
     torch.set_num_threads(cfg.threads)
     rng = _seed_all(cfg.seed)
     size = cfg.priors.image_size
