@@ -161,7 +161,8 @@ def test_the_whole_loop_on_the_real_frame(base: Path, generated: Path, real_scen
     run = tmp_path / "run"
     assert _train(monkeypatch, "--finetune", str(base), "--data", str(generated), str(real), "--val", str(real),
                   "--repeat-real", "2", "--epochs", "2", "--out", str(run)) == 0
-    assert "on 5 ROI images, validating on 1" in capsys.readouterr().out  # the labelled frame twice, beside 3
+    # the labelled frame twice beside the 3 generated ones, with its height map (a frame without is left out)
+    assert "on 5 ROI images, validating on 1" in capsys.readouterr().out
     model = tmp_path / "tuned"
     assert cli(["export", "--checkpoint", str(run / "last.pt"), "--out", str(model)]) == 0
     training = load_card(card_path(model.with_suffix(".onnx"))).training
