@@ -2,11 +2,14 @@
 
 A marker hidden by the bin, a cable or the arm must not stop the cell: when fewer than four ROI markers are
 detected, the missing centres are predicted from the board pose that ``solvePnP`` fits to the visible corners.
+A false marker (a part's pattern decoded as a board id) must not move the ROI: of the candidates found for the
+board's ids, the set kept is the one that lies as the board does (:func:`consistent_markers`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import product
 
 import cv2
 import numpy as np
@@ -52,7 +55,7 @@ class MarkerDetector:
             for mid, quad in near.items():
                 found.update(self._in_window(gray, quad, mid))
         if not near or not all(mid in found for mid in near):
-            found = self._search(gray, (0, 0))
+            found = consistent_markers(self._search(gray, (0, 0)), self.board)
         return {mid: _refine_corners(gray, quad) for mid, quad in found.items()}
 
     def _in_window(self, gray: np.ndarray, quad: np.ndarray, marker_id: int) -> dict[int, np.ndarray]:
@@ -61,18 +64,52 @@ class MarkerDetector:
         x1, y1 = np.minimum(np.ceil(quad.max(axis=0) + side).astype(int) + 1, gray.shape[::-1])
         if x0 >= x1 or y0 >= y1:
             return {}
-        found = self._search(gray[y0:y1, x0:x1], (x0, y0))
-        return {marker_id: found[marker_id]} if marker_id in found else {}
+        found = self._search(gray[y0:y1, x0:x1], (x0, y0)).get(marker_id, [])
+        return {marker_id: found[0]} if found else {}
 
-    def _search(self, gray: np.ndarray, offset: tuple[int, int]) -> dict[int, np.ndarray]:
+    def _search(self, gray: np.ndarray, offset: tuple[int, int]) -> dict[int, list[np.ndarray]]:
+        """Every candidate (4, 2) corners of each board id found, in the detector's order."""
         corners, ids, _ = self._detector.detectMarkers(np.ascontiguousarray(gray))
-        found: dict[int, np.ndarray] = {}
+        found: dict[int, list[np.ndarray]] = {}
         if ids is None:
             return found
         for c, i in zip(corners, ids.ravel(), strict=True):
-            if int(i) in self.board.markers and int(i) not in found:
-                found[int(i)] = c.reshape(4, 2).astype(np.float64) + offset
+            if int(i) in self.board.markers:
+                found.setdefault(int(i), []).append(c.reshape(4, 2).astype(np.float64) + offset)
         return found
+
+
+MAX_LAYOUT_RESIDUAL_PX = 3.0
+"""Markers lying as the board does fit one homography to 0.2–0.5 px RMS (corners of generated and real frames);
+a false marker among them puts it tens of pixels off."""
+
+
+def layout_residual_px(corners: dict[int, np.ndarray], board: Board) -> float:
+    """RMS distance (px) of the markers' corners from the one board → image homography that fits them all (0 for
+    fewer than two markers: one marker fits any homography)."""
+    if len(corners) < 2:
+        return 0.0
+    obj = np.concatenate([board.corners_mm(i) for i in corners]).astype(np.float64)
+    img = np.concatenate(list(corners.values()))
+    H, _ = cv2.findHomography(obj, img, 0)
+    if H is None:
+        return float("inf")
+    fit = cv2.perspectiveTransform(obj.reshape(-1, 1, 2), H).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum((fit - img) ** 2, axis=1))))
+
+
+def consistent_markers(candidates: dict[int, list[np.ndarray]], board: Board) -> dict[int, np.ndarray]:
+    """One corner set per board id, chosen so that the markers lie as the board does: of every choice among an
+    id's candidates, the one with the smallest :func:`layout_residual_px`; then, while that residual exceeds
+    :data:`MAX_LAYOUT_RESIDUAL_PX`, the marker whose removal lowers it most is dropped (a false marker whose
+    true one was not found; the ROI then predicts that one from the board pose)."""
+    ids = sorted(candidates)
+    choices = [dict(zip(ids, pick, strict=True)) for pick in product(*(candidates[i] for i in ids))]
+    chosen = min(choices, key=lambda c: layout_residual_px(c, board)) if choices else {}
+    while len(chosen) > 2 and layout_residual_px(chosen, board) > MAX_LAYOUT_RESIDUAL_PX:
+        drop = min(chosen, key=lambda i: layout_residual_px({k: v for k, v in chosen.items() if k != i}, board))
+        chosen = {k: v for k, v in chosen.items() if k != drop}
+    return chosen
 
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
