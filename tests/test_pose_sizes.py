@@ -3,15 +3,14 @@ checked where they are read, and applied to each detection by its class."""
 
 from __future__ import annotations
 
-import json
 import math
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from helpers.env import PROJECT_ROOT
+from helpers.model_copy import config_for, model_with_card
 
 from daemon.config import ConfigError, load_config
 from daemon.detect.detector import Detector
@@ -48,23 +47,6 @@ def _h_inv() -> np.ndarray:
 def _seen_at(table_xy: tuple[float, float], h: float) -> tuple[float, float]:
     """Board x, y of a point at height h whose ray meets the table at ``table_xy``."""
     return tuple(275.0 + (v - 275.0) * (800.0 - h) / 800.0 for v in table_xy)
-
-
-def _model_with_card(folder: Path, **card: object) -> Path:
-    """A copy of the shipped model whose card has ``card``'s keys set as well."""
-    folder.mkdir(exist_ok=True)
-    data = json.loads(card_path(MODEL).read_text())
-    data.update(card)
-    for f in (MODEL.name, data["rebox"]["file"]):
-        shutil.copy(MODEL.parent / f, folder / f)
-    (folder / card_path(MODEL).name).write_text(json.dumps(data))
-    return folder / MODEL.name
-
-
-def _config(folder: Path, model: Path, extra: str = "") -> Path:
-    cfg = folder / "cell.toml"
-    cfg.write_text(f'[detector]\nmodel = "{model}"\n{extra}')
-    return cfg
 
 
 def test_each_key_takes_the_configurations_table_else_the_cards_else_pose() -> None:
@@ -135,25 +117,25 @@ def test_the_grasp_offset_moves_the_pick_point_along_the_axis_toward_the_yaw() -
 def test_the_cards_parts_and_the_configurations_classes_reach_the_pose(scene: Path, tmp_path: Path) -> None:
     """The card's grasp offset moves every pen's pick point 25 mm along its axis; the configuration's table for the
     class replaces that key (back to the middle) and keeps the card's others."""
-    model = _model_with_card(tmp_path / "model", parts={"pen": {"grasp_offset_mm": 25.0, "part_length_mm": 130.0}})
+    model = model_with_card(tmp_path / "model", parts={"pen": {"grasp_offset_mm": 25.0, "part_length_mm": 130.0}})
     assert load_card(card_path(model)).parts == {"pen": PartSizes(part_length_mm=130.0, grasp_offset_mm=25.0)}
     f = Recording(scene).read(0)
     detector = Detector(model)
-    plain = Perception.from_config(load_config(_config(tmp_path, MODEL)), detector=Detector(MODEL)).process(
+    plain = Perception.from_config(load_config(config_for(tmp_path, MODEL)), detector=Detector(MODEL)).process(
         f.color, f.depth, f.K)
-    grasped = Perception.from_config(load_config(_config(tmp_path, model)), detector=detector).process(
+    grasped = Perception.from_config(load_config(config_for(tmp_path, model)), detector=detector).process(
         f.color, f.depth, f.K)
     assert plain.poses and len(grasped.poses) == len(plain.poses)
     for p, g in zip(plain.poses, grasped.poses, strict=True):
         assert g.position_mm == pytest.approx(grasp_point(p, 25.0).position_mm, abs=1e-6)
-    cfg = _config(tmp_path, model, "[pose.classes.pen]\ngrasp_offset_mm = 0.0\n")
+    cfg = config_for(tmp_path, model, "[pose.classes.pen]\ngrasp_offset_mm = 0.0\n")
     middle = Perception.from_config(load_config(cfg), detector=detector).process(f.color, f.depth, f.K)
     assert [p.position_mm for p in middle.poses] == [p.position_mm for p in plain.poses]
 
 
 def test_a_size_table_for_a_class_the_model_does_not_detect_is_refused(tmp_path: Path,
                                                                        capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = _config(tmp_path, MODEL, "[pose.classes.pens]\npart_length_mm = 120.0\n")
+    cfg = config_for(tmp_path, MODEL, "[pose.classes.pens]\npart_length_mm = 120.0\n")
     with pytest.raises(ModelError, match=r"pose\.classes\.pens .*no class 'pens'.*binpick-pens\.int8\.json: pen\)"):
         Perception.from_config(load_config(cfg), detector=Detector(MODEL))
     assert cli(["config", "check", str(cfg)]) == 2
@@ -167,14 +149,14 @@ def test_a_size_table_for_a_class_the_model_does_not_detect_is_refused(tmp_path:
 ])
 def test_a_bad_size_table_is_refused_naming_the_file_and_the_key(tmp_path: Path, table: str, key: str,
                                                                  expected: str) -> None:
-    cfg = _config(tmp_path, MODEL, f"[pose.classes.pen]\n{table}\n")
+    cfg = config_for(tmp_path, MODEL, f"[pose.classes.pen]\n{table}\n")
     with pytest.raises(ConfigError) as e:
         load_config(cfg)
     assert e.value.file == str(cfg) and e.value.key == key and expected in e.value.message
 
 
 def test_a_card_with_parts_for_an_unknown_class_is_refused_naming_the_file_and_the_key(tmp_path: Path) -> None:
-    card = card_path(_model_with_card(tmp_path, parts={"bolt": {"part_length_mm": 40.0}}))
+    card = card_path(model_with_card(tmp_path, parts={"bolt": {"part_length_mm": 40.0}}))
     with pytest.raises(ModelError) as e:
         load_card(card)
     assert str(e.value).startswith(f"{card}: parts.bolt: expected one of the card's classes (pen)")

@@ -4,12 +4,12 @@ and applied to each detection by its class."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers.env import PROJECT_ROOT
+from helpers.model_copy import config_for, model_with_card
 
 from daemon.config import load_config
 from daemon.detect.detector import Detector
@@ -36,23 +36,6 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _model_with_card(folder: Path, **card: object) -> Path:
-    """A copy of the shipped model whose card has ``card``'s keys set as well."""
-    folder.mkdir(exist_ok=True)
-    data = json.loads(card_path(MODEL).read_text())
-    data.update(card)
-    for f in (MODEL.name, data["rebox"]["file"]):
-        shutil.copy(MODEL.parent / f, folder / f)
-    (folder / card_path(MODEL).name).write_text(json.dumps(data))
-    return folder / MODEL.name
-
-
-def _config(folder: Path, model: Path, extra: str = "") -> Path:
-    cfg = folder / "cell.toml"
-    cfg.write_text(f'[detector]\nmodel = "{model}"\n{extra}')
-    return cfg
-
-
 def test_a_class_takes_the_configurations_table_else_the_cards_else_the_defaults() -> None:
     card = {"pen": PoseTuning(end_search_mm=25.0), "bolt": PoseTuning(end_search_mm=10.0)}
     config = {"bolt": PoseTuning(shadow_mm=4.0)}
@@ -75,14 +58,14 @@ def test_each_box_is_measured_with_its_own_tuning() -> None:
 
 
 def test_the_cards_tuning_reaches_the_pose_and_the_configurations_replaces_it(scene: Path, tmp_path: Path) -> None:
-    model = _model_with_card(tmp_path / "model", pose_tuning={"pen": {"min_depth_pixels": 10**9}})
+    model = model_with_card(tmp_path / "model", pose_tuning={"pen": {"min_depth_pixels": 10**9}})
     assert load_card(card_path(model)).pose_tuning == {"pen": BLIND}
     f = Recording(scene).read(0)
     detector = Detector(model)
-    card_only = Perception.from_config(load_config(_config(tmp_path, model)), detector=detector).process(
+    card_only = Perception.from_config(load_config(config_for(tmp_path, model)), detector=detector).process(
         f.color, f.depth, f.K)
     assert card_only.poses and all(p.low_confidence for p in card_only.poses)
-    cfg = _config(tmp_path, model, "[pose.tuning.pen]\nend_search_mm = 20.0\n")
+    cfg = config_for(tmp_path, model, "[pose.tuning.pen]\nend_search_mm = 20.0\n")
     configured = Perception.from_config(load_config(cfg), detector=detector).process(f.color, f.depth, f.K)
     assert configured.poses and not any(p.low_confidence for p in configured.poses)
 
@@ -95,7 +78,7 @@ def test_the_cards_tuning_reaches_the_pose_and_the_configurations_replaces_it(sc
 ])
 def test_a_card_with_a_bad_tuning_is_refused_naming_the_file_and_the_key(tmp_path: Path, tuning: dict, key: str,
                                                                         expected: str) -> None:
-    card = card_path(_model_with_card(tmp_path, pose_tuning=tuning))
+    card = card_path(model_with_card(tmp_path, pose_tuning=tuning))
     with pytest.raises(ModelError) as e:
         load_card(card)
     assert str(e.value).startswith(f"{card}: {key}: ") and expected in str(e.value)
@@ -111,7 +94,7 @@ def test_a_tuning_for_a_class_the_model_does_not_detect_is_refused(tmp_path: Pat
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     """A misspelt class name would leave the class on the defaults without a word: the daemon's perception and
     ``config check`` refuse it, naming the key and the model's card."""
-    cfg = _config(tmp_path, MODEL, "[pose.tuning.pens]\nend_search_mm = 25.0\n")
+    cfg = config_for(tmp_path, MODEL, "[pose.tuning.pens]\nend_search_mm = 25.0\n")
     with pytest.raises(ModelError, match=r"pose\.tuning\.pens .*no class 'pens'.*binpick-pens\.int8\.json: pen\)"):
         Perception.from_config(load_config(cfg), detector=Detector(MODEL))
     assert cli(["config", "check", str(cfg)]) == 2
