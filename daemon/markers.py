@@ -8,6 +8,7 @@ board's ids, the set kept is the one that lies as the board does (:func:`consist
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from itertools import product
 
@@ -103,12 +104,14 @@ def consistent_markers(candidates: dict[int, list[np.ndarray]], board: Board) ->
     id's candidates, the one with the smallest :func:`layout_residual_px`; then, while that residual exceeds
     :data:`MAX_LAYOUT_RESIDUAL_PX`, the marker whose removal lowers it most is dropped (a false marker whose
     true one was not found; the ROI then predicts that one from the board pose)."""
+    def best(sets: Iterable[dict[int, np.ndarray]]) -> tuple[float, dict[int, np.ndarray]]:
+        """The set of smallest residual, with it (each residual fitted once)."""
+        return min(((layout_residual_px(c, board), c) for c in sets), key=lambda rc: rc[0], default=(0.0, {}))
+
     ids = sorted(candidates)
-    choices = [dict(zip(ids, pick, strict=True)) for pick in product(*(candidates[i] for i in ids))]
-    chosen = min(choices, key=lambda c: layout_residual_px(c, board)) if choices else {}
-    while len(chosen) > 2 and layout_residual_px(chosen, board) > MAX_LAYOUT_RESIDUAL_PX:
-        drop = min(chosen, key=lambda i: layout_residual_px({k: v for k, v in chosen.items() if k != i}, board))
-        chosen = {k: v for k, v in chosen.items() if k != drop}
+    residual, chosen = best(dict(zip(ids, pick, strict=True)) for pick in product(*(candidates[i] for i in ids)))
+    while len(chosen) > 2 and residual > MAX_LAYOUT_RESIDUAL_PX:
+        residual, chosen = best({k: v for k, v in chosen.items() if k != drop} for drop in chosen)
     return chosen
 
 
