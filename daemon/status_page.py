@@ -1,22 +1,29 @@
 """The status page a technician opens (``/`` of :mod:`daemon.status_http`): one HTML document with its style and
 script, which polls ``/api/status`` and ``/api/targets`` each second and shows the annotated frame."""
 
-PAGE = """<!doctype html>
+HOUSE_CSS = """:root { --bg: #eceff3; --panel: #fff; --ink: #1d232a; --muted: #5c6773; --line: #dde2e7; --head: #161b22;
+  --ok: #1a7f37; --warn: #bf8700; --fault: #cf222e; --unknown: #57606a; }
+* { box-sizing: border-box; }
+body { margin: 0; background: var(--bg); color: var(--ink);
+  font: 14px/1.4 system-ui, "Segoe UI", Roboto, "DejaVu Sans", sans-serif; }
+.brand { color: #8b98a5; font-weight: 600; letter-spacing: .05em; }
+.panel { background: var(--panel); border: 1px solid var(--line); border-radius: 6px; padding: 10px 14px; }
+h2 { margin: 0 0 6px; color: var(--muted); font-size: 12px; letter-spacing: .06em; text-transform: uppercase; }
+table { width: 100%; border-collapse: collapse; font-variant-numeric: tabular-nums; }
+"""
+"""The house style both browser pages share (the status page and `binpick label`'s): palette, type, panels,
+tables."""
+
+PAGE = ("""<!doctype html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <title>binpick status</title>
 <style>
-:root { --bg: #eceff3; --panel: #fff; --ink: #1d232a; --muted: #5c6773; --line: #dde2e7; --head: #161b22;
-  --ok: #1a7f37; --warn: #bf8700; --fault: #cf222e; --unknown: #57606a; }
-* { box-sizing: border-box; }
-[hidden] { display: none !important; }
-body { margin: 0; background: var(--bg); color: var(--ink);
-  font: 14px/1.4 system-ui, "Segoe UI", Roboto, "DejaVu Sans", sans-serif; }
+""" + HOUSE_CSS + """[hidden] { display: none !important; }
 header { background: var(--head); color: #e6edf3; display: flex; align-items: center; gap: 18px;
   flex-wrap: wrap; padding: 12px 20px; }
-.brand { color: #8b98a5; font-weight: 600; letter-spacing: .05em; }
 #state { background: var(--unknown); color: #fff; border-radius: 6px; padding: 4px 16px;
   font-size: 28px; font-weight: 700; letter-spacing: .03em; text-transform: uppercase; }
 #state.ok { background: var(--ok); } #state.warn { background: var(--warn); }
@@ -30,15 +37,12 @@ main { display: grid; grid-template-columns: minmax(0, 3fr) minmax(320px, 2fr); 
   align-items: start; }
 @media (max-width: 900px) { main { grid-template-columns: 1fr; } }
 .side { display: flex; flex-direction: column; gap: 16px; min-width: 0; }
-.panel { background: var(--panel); border: 1px solid var(--line); border-radius: 6px; padding: 10px 14px; }
-h2 { margin: 0 0 6px; color: var(--muted); font-size: 12px; letter-spacing: .06em; text-transform: uppercase; }
 #frame-box { background: #0d1117; border-radius: 4px; min-height: 320px; display: flex;
   align-items: center; justify-content: center; }
 #frame { display: block; width: 100%; height: auto; max-height: calc(100vh - 150px); object-fit: contain; }
 body.stale #frame { opacity: .45; }
 #noframe { color: #8b98a5; font-size: 16px; }
 .scroll { overflow-x: auto; }
-table { width: 100%; border-collapse: collapse; font-variant-numeric: tabular-nums; }
 th, td { padding: 3px 8px; border-bottom: 1px solid var(--line); text-align: left; white-space: nowrap; }
 tr:last-child td { border-bottom: 0; }
 th { color: var(--muted); font-size: 12px; font-weight: 600; }
@@ -214,4 +218,4 @@ poll();
 </script>
 </body>
 </html>
-""".encode()
+""").encode()

@@ -2,21 +2,17 @@
 nothing fetched but the API and the ROI images. The ROI is an SVG whose user units are ROI pixels, so a box's
 numbers on the page are the ones saved."""
 
-PAGE = """<!doctype html>
+from daemon.status_page import HOUSE_CSS
+
+PAGE = ("""<!doctype html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <title>binpick label</title>
 <style>
-:root { --bg: #eceff3; --panel: #fff; --ink: #1d232a; --muted: #5c6773; --line: #dde2e7; --head: #161b22;
-  --ok: #1a7f37; --fault: #cf222e; }
-* { box-sizing: border-box; }
-body { margin: 0; background: var(--bg); color: var(--ink);
-  font: 14px/1.4 system-ui, "Segoe UI", Roboto, "DejaVu Sans", sans-serif; }
-header { background: var(--head); color: #e6edf3; display: flex; align-items: center; gap: 14px;
+""" + HOUSE_CSS + """header { background: var(--head); color: #e6edf3; display: flex; align-items: center; gap: 14px;
   flex-wrap: wrap; padding: 10px 20px; }
-.brand { color: #8b98a5; font-weight: 600; letter-spacing: .05em; }
 #frame-label { font-size: 18px; font-weight: 600; font-variant-numeric: tabular-nums; }
 #dirty { color: #f0b72f; font-weight: 600; }
 button { font: inherit; padding: 4px 12px; border-radius: 5px; border: 1px solid #8b98a5; background: #f6f8fa;
@@ -26,8 +22,6 @@ button { font: inherit; padding: 4px 12px; border-radius: 5px; border: 1px solid
 #message.error { color: #ff7b72; font-weight: 600; }
 main { display: grid; grid-template-columns: auto minmax(300px, 1fr); gap: 16px; padding: 16px 20px;
   align-items: start; }
-.panel { background: var(--panel); border: 1px solid var(--line); border-radius: 6px; padding: 10px 14px; }
-h2 { margin: 0 0 6px; color: var(--muted); font-size: 12px; letter-spacing: .06em; text-transform: uppercase; }
 #roi { display: block; background: #0d1117; user-select: none; touch-action: none; }
 .box { fill: rgba(255, 255, 255, .06); stroke-width: 1.2; cursor: move; }
 .box.difficult { stroke-dasharray: 4 2; }
@@ -36,7 +30,6 @@ h2 { margin: 0 0 6px; color: var(--muted); font-size: 12px; letter-spacing: .06e
 .axis { stroke-width: .8; pointer-events: none; }
 .handle { fill: #fff; stroke: #161b22; stroke-width: .8; }
 .handle.rot { cursor: grab; } .handle.len, .handle.wid { cursor: crosshair; }
-table { width: 100%; border-collapse: collapse; font-variant-numeric: tabular-nums; }
 th, td { padding: 2px 6px; border-bottom: 1px solid var(--line); text-align: left; white-space: nowrap; }
 td.num, th.num { text-align: right; }
 tr.selected td { background: #ddf4ff; }
@@ -336,4 +329,4 @@ window.addEventListener("beforeunload", (e) => { if (dirty) e.preventDefault(); 
 </script>
 </body>
 </html>
-""".encode()
+""").encode()
