@@ -1,4 +1,5 @@
-"""``binpick dataset check`` / ``dataset roi`` on the real frame of the paper's cell and on small made-up recordings."""
+"""``binpick dataset check`` / ``roi`` / ``show`` on the real frame of the paper's cell and on small made-up
+recordings."""
 
 from __future__ import annotations
 
@@ -10,10 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
+from daemon.annotate import scale_rboxes
 from daemon.board import Board
 from daemon.geometry.rbox import rbox_to_corners
+from daemon.markers import MarkerDetector, locate_roi
 from daemon.recording import CameraInfo, GroundTruthObject, Recording, RecordingInfo, RecordingWriter
 from tools.cli import main as cli_main
+from tools.dataset_cmd import CLASS_COLOURS, grasp_points_roi
 from tools.labels.rbox_set import read_rbox_set
 
 # A fronto-parallel board 800 mm in front of a 400 × 400 camera with f = 800 px: 1 mm on the board is 1 px, and
@@ -176,6 +180,59 @@ def test_roi_without_any_resolvable_frame_fails(tmp_path: Path, capsys: pytest.C
     assert "no frame with ground truth and resolvable markers" in capsys.readouterr().err
 
 
+def test_show_draws_each_labelled_frame_with_its_classes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = make_recording(tmp_path / "rec")
+    out = tmp_path / "pictures"
+    assert cli_main(["dataset", "show", str(rec), "--out", str(out)]) == 0
+    report = capsys.readouterr().out
+    assert f"wrote 2 pictures (pen) to {out}" in report and "skipped 1 frames without ground truth" in report
+    assert "skipped 1 frames whose markers could not be resolved: 000002" in report
+    assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000001.png"]
+    img = cv2.imread(str(out / "000000.png"))
+    assert img.shape == (600, 600, 3)  # the ROI x2
+    edge = rbox_to_corners(scale_rboxes(np.array([PEN]), 2.0))[0][:2].mean(axis=0)
+    x, y = np.rint(edge).astype(int)  # the middle of the pen's first side: drawn in the first class's colour
+    assert (np.abs(img[y - 2:y + 3, x - 2:x + 3].astype(int) - CLASS_COLOURS[0]).sum(axis=-1) < 60).any()
+    assert cli_main(["dataset", "show", str(rec), "--out", str(tmp_path / "one"), "--frames", "1"]) == 0
+    assert [p.name for p in (tmp_path / "one").iterdir()] == ["000000.png"]
+
+
+def test_show_sees_a_grasp_point_through_the_camera() -> None:
+    """Fronto-parallel board 800 mm away, f = 800 px, camera above board (150.5, 150.5) mm: a point 80 mm above
+    board (100, 90) lies at 800 · (X − 150.5) / (800 − 80) + 150.5 ROI px (higher: further from the centre)."""
+    view = locate_roi(MarkerDetector(BOARD), render(), K, None, 300)
+    assert view is not None
+    (u, v), = grasp_points_roi(view, np.array([[100.0, 90.0, 80.0]]), K, None)
+    assert (u, v) == pytest.approx((800 * (100 - 150.5) / 720 + 150.5, 800 * (90 - 150.5) / 720 + 150.5), abs=0.3)
+
+
+def inside(points: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
+    """Whether each point lies in its rotated box, grown by ``margin`` px on every side."""
+    cx, cy, length, width, angle = np.asarray(boxes, float).T
+    a = np.radians(angle)
+    dx, dy = points[:, 0] - cx, points[:, 1] - cy
+    along, across = dx * np.cos(a) + dy * np.sin(a), -dx * np.sin(a) + dy * np.cos(a)
+    return (np.abs(along) <= length / 2 + margin) & (np.abs(across) <= width / 2 + margin)
+
+
+def test_shown_grasp_points_of_generated_parts_lie_on_them(tmp_path: Path) -> None:
+    """A spec's scenes, as a reviewer checks them: each part's grasp point, seen through the camera, is in its box."""
+    rec = tmp_path / "rec"
+    assert cli_main(["synth", "--out", str(rec), "--frames", "2", "--seed", "5", "--quiet", "--part",
+                     "config/parts/aa-cell.toml", "--part", "config/parts/m8x40-hex-bolt.toml"]) == 0
+    recording = Recording(rec)
+    detector, checked = MarkerDetector(recording.info.board), 0
+    for frame in recording:
+        view = locate_roi(detector, frame.color, frame.K, recording.info.camera.dist, recording.info.roi_size_px)
+        assert view is not None and frame.objects
+        grasp = grasp_points_roi(view, np.array([o.position_mm for o in frame.objects]), frame.K,
+                                 recording.info.camera.dist)
+        assert inside(grasp, np.array([o.rbox for o in frame.objects]), margin=0.5).all()
+        checked += len(frame.objects)
+    assert checked >= 4
+    assert cli_main(["dataset", "show", str(rec), "--out", str(tmp_path / "pictures")]) == 0
+
+
 # --- the real frame (../shared/real/paper_scene_1, read-only) -------------------------------------------------
 
 
@@ -203,3 +260,16 @@ def test_roi_real_recording_with_marker_id1_hidden(real_scene: Path, tmp_path: P
     assert roi.shape == (300, 300, 3)
     reference = cv2.imread(str(real_scene / "roi.png"))  # warped with ID1 recovered by hand (labelling_details)
     assert np.abs(roi.astype(int) - reference).mean() < 3.0
+
+
+def test_show_real_recording_grasp_points_lie_on_the_pens(real_scene: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["dataset", "show", str(real_scene), "--out", str(tmp_path)]) == 0
+    assert "wrote 1 pictures (pen)" in capsys.readouterr().out
+    recording = Recording(real_scene)
+    frame = recording.read(0)
+    view = locate_roi(MarkerDetector(recording.info.board), frame.color, frame.K, recording.info.camera.dist, 300)
+    assert view is not None and frame.objects
+    grasp = grasp_points_roi(view, np.array([o.position_mm for o in frame.objects]), frame.K,
+                             recording.info.camera.dist)
+    assert inside(grasp, np.array([o.rbox for o in frame.objects]), margin=0.5).all()
