@@ -81,6 +81,17 @@ results: $(STAMP)
 	    $(if $(HAVE_REAL),--eval 'real frame of the paper cell (int8)=$(RESULTS)/real.int8.json') \
 	    --bench 'int8=$(RESULTS)/bench.int8.json' --bench 'fp32=$(RESULTS)/bench.fp32.json'
 
+# The pictures of docs/your-parts.md (docs/images/your-parts/), made by the tools: generated scenes of the part
+# specs, and the AA-cell model of its "From a spec to a model" (AA_RUN: its training run, with plots/ from
+# `binpick eval --plots`; AA_MODEL) with its curves, its detections and the labeller pre-filled by it (a headless
+# chromium screenshot). A few seconds; nothing is trained. The recordings made on the way are kept under $(DATA).
+.PHONY: your-parts-pictures
+AA_RUN ?= runs/aa
+AA_MODEL ?= models/aa.int8.onnx
+your-parts-pictures: $(STAMP)
+	$(BIN)/python scripts/your_parts_pictures.py --run $(AA_RUN) --plots $(AA_RUN)/plots --model $(AA_MODEL) \
+	    --work $(DATA)/your-parts-pictures --out docs/images/your-parts
+
 # Install on the cell PC (docs/deployment.md): the venv under $(PREFIX) (no PyTorch), the systemd units, the udev
 # rules and /etc/binpick/binpick.toml. `sudo make install`; DESTDIR=DIR stages the tree under DIR instead of /;
 # EXTRAS=oak (or oak,realsense) adds the camera SDK.
