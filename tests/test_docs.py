@@ -75,3 +75,17 @@ def test_pose_doc_lists_every_tuning_key_with_its_default() -> None:
     doc = (PROJECT_ROOT / "docs" / "pose.md").read_text()
     rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+?) \|", doc, re.M))
     assert rows == {f.name: f"{f.default:g}" for f in dataclasses.fields(PoseTuning)}
+
+
+def test_docs_links_and_pictures_point_at_files_of_the_repository() -> None:
+    """Every relative link and picture of the README and docs/*.md (code blocks aside) names a file that exists."""
+    docs = [PROJECT_ROOT / "README.md", *sorted((PROJECT_ROOT / "docs").glob("*.md"))]
+    targets = 0
+    for doc in docs:
+        text = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+        for target in re.findall(r"\]\(([^)\s#]+)(?:#[^)]*)?\)", text):
+            if re.match(r"[a-z]+:", target):  # http:, https:, mailto:
+                continue
+            targets += 1
+            assert (doc.parent / target).exists(), f"{doc.relative_to(PROJECT_ROOT)}: {target} does not exist"
+    assert targets
