@@ -154,9 +154,9 @@ class PoseConfig:
     """``[pose.tuning.<class>]``: the metric pose's tuning for the model's class of that name, over the model
     card's (:class:`~daemon.pose.tuning.PoseTuning`; keys left out take the defaults)."""
     classes: dict[str, PartSizes] = field(default_factory=dict)
-    """``[pose.classes.<class>]``: the sizes of the model's class of that name (the keys above and
-    ``grasp_offset_mm``, each optional), over the model card's ``parts`` and then the numbers above
-    (:mod:`daemon.pose.sizes`)."""
+    """``[pose.classes.<class>]``: the sizes of the model's class of that name (the keys above,
+    ``grasp_offset_mm`` and ``grasp_depth_mm``, each optional), over the model card's ``parts`` and then the numbers
+    above (and ``[picking.gripper] grasp_depth_mm``, else half the class's thickness: :mod:`daemon.pose.sizes`)."""
 
 
 @dataclass(frozen=True)

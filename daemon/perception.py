@@ -30,7 +30,7 @@ from daemon.markers import MarkerDetector, RoiView, locate_roi, marker_centres, 
 from daemon.pose import Pose
 from daemon.pose.metric import boxes_in_roi, metric_poses
 from daemon.pose.paper import paper_pose
-from daemon.pose.sizes import ClassSizes, PartSizes, class_sizes, grasp_point
+from daemon.pose.sizes import ClassSizes, PartSizes, class_sizes, grasp_depth_problem, grasp_point
 from daemon.pose.tuning import (
     DEFAULT_TUNING,
     PART_LENGTH_MM,
@@ -104,21 +104,19 @@ class Perception:
         ``detector``: the one ``[detector]`` asks for, already loaded (the daemon keeps its own across
         calibration reloads; default: load it); ``board``: the board as a recording describes it (default
         ``[board]``); ``baseline``: the commissioning baseline (drift check). Each class's pose tuning is
-        ``[pose.tuning.<class>]``, else the model card's ``pose_tuning``, else the defaults; its sizes, key by
-        key, ``[pose.classes.<class>]``'s, else the card's ``parts``, else ``[pose]``'s. Raises
-        :class:`ModelError` for a model that cannot be loaded, whose input size is not ``[roi] size_px``, or that
-        does not detect a class ``[pose.tuning]`` or ``[pose.classes]`` names."""
+        ``[pose.tuning.<class>]``, else the model card's ``pose_tuning``, else the defaults; its sizes
+        (:func:`config_sizes`). Raises :class:`ModelError` for a model that cannot be loaded, whose input size is
+        not ``[roi] size_px``, that does not detect a class ``[pose.tuning]`` or ``[pose.classes]`` names, or
+        one of whose classes would be grasped deeper than it is thick."""
         detector = detector or detector_for(config.detector)
         check_roi_size(config.roi.size_px, detector.card, detector.model_path)
         p = config.pose
         check_tuned_classes(p.tuning, detector.card, detector.model_path)
-        check_tuned_classes(p.classes, detector.card, detector.model_path, "pose.classes")
+        sizes = config_sizes(config, detector.card, detector.model_path)
         return cls(board or config.board, detector, pose_method=p.method, fallback_height_mm=p.part_top_height_mm,
                    part_thickness_mm=p.part_thickness_mm, part_length_mm=p.part_length_mm, baseline=baseline,
                    drift_px=config.calibration.drift_px,
-                   tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning),
-                   sizes=class_sizes(detector.card.classes, detector.card.parts, p.classes,
-                                     ClassSizes(p.part_length_mm, p.part_thickness_mm, p.part_top_height_mm)))
+                   tuning=class_tunings(detector.card.classes, detector.card.pose_tuning, p.tuning), sizes=sizes)
 
     def process(self, color: np.ndarray, depth: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None
                 ) -> PerceptionResult:
@@ -167,7 +165,8 @@ class Perception:
         return [self.tuning.get(int(c), DEFAULT_TUNING) for c in class_ids]
 
     def sizes_of(self, class_ids: ClassIds) -> list[ClassSizes]:
-        """The part sizes and grasp of each class id."""
+        """The part sizes and grasp of each class id (one per detection, as :func:`daemon.picking.candidates`
+        takes them)."""
         return [self.sizes.get(int(c)) or self._base_sizes for c in class_ids]
 
     @property
@@ -244,6 +243,27 @@ def check_roi_size(size_px: int, card: ModelCard, model: Path) -> None:
         s = card.input_size_px
         raise ModelError(f"roi.size_px = {size_px} in the configuration, but {model} takes {s} x {s} px ROI images "
                          f"(its card's input_size_px): set roi.size_px = {s} or use a model trained at {size_px} px")
+
+
+def config_sizes(config: Config, card: ModelCard, model: Path) -> dict[int, ClassSizes]:
+    """Each class id's sizes and grasp as ``config`` and the card of ``model`` give them, key by key
+    ``[pose.classes.<class>]``'s, else the card's ``parts``, else ``[pose]``'s (the grasp depth
+    ``[picking.gripper]``'s, else half the class's thickness: :func:`~daemon.pose.sizes.class_sizes`). Raises
+    :class:`ModelError` for a ``[pose.classes]`` table of a class the model does not detect, or a class grasped
+    deeper than it is thick (the fingertips would stand on what it lies on), naming the key to set."""
+    check_tuned_classes(config.pose.classes, card, model, "pose.classes")
+    p = config.pose
+    sizes = class_sizes(card.classes, card.parts, p.classes,
+                        ClassSizes(p.part_length_mm, p.part_thickness_mm, p.part_top_height_mm,
+                                   grasp_depth_mm=config.picking.gripper.grasp_depth_mm))
+    for k, s in sizes.items():
+        if problem := grasp_depth_problem(s.fingertip_depth_mm, s.part_thickness_mm):
+            name = card.classes[k - 1]
+            raise ModelError(f"pose.classes.{name}.grasp_depth_mm in the configuration: class {name!r} of {model}: "
+                             f"{problem}; set it at most {s.part_thickness_mm:g} (half grips a lying part at its "
+                             "widest), or leave [picking.gripper] grasp_depth_mm out (each class: half its "
+                             "thickness)")
+    return sizes
 
 
 def check_tuned_classes(tuned: Mapping[str, PoseTuning | PartSizes], card: ModelCard, model: Path,

@@ -4,8 +4,9 @@ An object is pickable when its score is high enough (and its depth was measured,
 point lies inside the bin and not too near its wall, within the robot's reach (when the robot calibration is
 known), the part is not tilted too steeply, it is not on the avoid list (recently reported as a failed pick),
 both fingers of the gripper have room to go down beside it (the depth under each finger's footprint lies below
-the fingertips), and no surer detection is the same part (:func:`same_part`). Each object left out gets the
-:class:`~daemon.reasons.Reason` of the first rule it fails, in that order.
+the fingertips, at the grasp depth of the part's own class), and no surer detection is the same part
+(:func:`same_part`). Each object left out gets the :class:`~daemon.reasons.Reason` of the first rule it fails, in
+that order.
 The outcome distinguishes *picks available*, *objects seen but none pickable* and *bin empty*.
 """
 
@@ -25,6 +26,7 @@ from daemon.geometry.raster import quad_pixels
 from daemon.geometry.rbox import axis_angle_deg
 from daemon.markers import BoardPose
 from daemon.pose import Pose
+from daemon.pose.sizes import ClassSizes
 from daemon.projection import board_points, board_to_image
 from daemon.reasons import Reason
 
@@ -48,7 +50,8 @@ class Gripper:
     """A two-finger parallel gripper closing across the part, in mm. The defaults model one of a UR3's class, a
     Robotiq Hand-E (50 mm stroke), fully open, with a plain pair of fingers 20 mm along the part and 10 mm thick,
     gripping the shipped model's pens (15 mm thick when lying) at their middle. Measure your own
-    (docs/commissioning.md, "Your gripper")."""
+    (docs/commissioning.md, "Your gripper"). How deep it goes is each class's own
+    (:attr:`~daemon.pose.sizes.ClassSizes.fingertip_depth_mm`), carried by each :class:`Candidate`."""
 
     finger_length_mm: Positive = 20.0
     """Finger size along the part's long axis (the pad's width)."""
@@ -57,10 +60,11 @@ class Gripper:
     opening_mm: Positive = 50.0
     """Distance between the fingers' inner faces when open, as the robot program opens them (a Hand-E's full
     stroke)."""
-    grasp_depth_mm: NonNegative = 7.5
-    """How far below the part's top the fingertips go: half the part's thickness (a parallel grip holds a lying
-    part at its middle, its widest), which keeps the fingertips half a thickness above what the part lies on,
-    the margin the depth's noise over that floor needs."""
+    grasp_depth_mm: NonNegative | None = None
+    """How far below the part's top the fingertips go, for every class without its own (``[pose.classes.<class>]``
+    or the model card's ``parts``: :mod:`daemon.pose.sizes`); None: half each class's thickness (a parallel grip
+    holds a lying part at its middle, its widest), which keeps the fingertips half a thickness above what the
+    part lies on, the margin the depth's noise over that floor needs: 7.5 mm for the shipped model's pens."""
 
 
 @dataclass(frozen=True)
@@ -114,12 +118,15 @@ class Candidate:
     score: float
     class_id: int
     pose: Pose
+    grasp_depth_mm: float
+    """How far below the part's top (``pose``'s height) the fingertips go: its class's."""
 
 
-def candidates(detections: Detections, poses: Sequence[Pose]) -> list[Candidate]:
-    """A frame's detections with their poses (one per detection), as pick selection sees them."""
-    return [Candidate(k, float(detections.scores[k]), int(detections.class_ids[k]), poses[k])
-            for k in range(len(detections))]
+def candidates(detections: Detections, poses: Sequence[Pose], sizes: Sequence[ClassSizes]) -> list[Candidate]:
+    """A frame's detections with their poses and their classes' sizes (one each per detection,
+    :meth:`daemon.perception.Perception.sizes_of`), as pick selection sees them."""
+    return [Candidate(k, float(detections.scores[k]), int(detections.class_ids[k]), poses[k],
+                      sizes[k].fingertip_depth_mm) for k in range(len(detections))]
 
 
 @dataclass(frozen=True)
@@ -168,7 +175,7 @@ def too_steep(pose: Pose, max_tilt_deg: float) -> bool:
 
 
 def why_not_pickable(c: Candidate, rules: PickRules, polygon: np.ndarray, to_base: ToBase | None,
-                     avoid: AvoidList | None, clearance: Callable[[Pose], bool]) -> Reason | None:
+                     avoid: AvoidList | None, clearance: Callable[[Candidate], bool]) -> Reason | None:
     """The first rule one candidate fails (in :class:`~daemon.reasons.Reason` order, same part aside), or None."""
     p = c.pose.position_mm
     inside = inside_distance_mm(p, polygon) if len(polygon) >= 3 else None
@@ -186,7 +193,7 @@ def why_not_pickable(c: Candidate, rules: PickRules, polygon: np.ndarray, to_bas
         return Reason.TOO_STEEP
     if avoid is not None and avoid.blocks(p, rules.avoid_radius_mm):
         return Reason.AVOID_LIST
-    if rules.check_clearance and not clearance(c.pose):
+    if rules.check_clearance and not clearance(c):
         return Reason.CLEARANCE
     return None
 
@@ -219,11 +226,11 @@ def heights_in_footprint(depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardP
 
 
 def fingers_clear(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, gripper: Gripper,
-                  tolerance_mm: float = 0.0) -> tuple[bool, bool]:
+                  grasp_depth_mm: float, tolerance_mm: float = 0.0) -> tuple[bool, bool]:
     """For each finger (the −v and +v side of :func:`finger_footprints_mm`), whether it can come down to
     ``grasp_depth_mm`` below the part's top: whether the depth seen in its footprint at that level lies below its
     tip, give or take ``tolerance_mm`` (its 90th percentile: a few stray pixels are no neighbour)."""
-    tip = pose.position_mm[2] - gripper.grasp_depth_mm
+    tip = pose.position_mm[2] - grasp_depth_mm
     out = []
     for quad in finger_footprints_mm(pose, gripper):
         heights = heights_in_footprint(depth_mm, K, board_pose, quad, tip)
@@ -231,11 +238,11 @@ def fingers_clear(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: B
     return out[0], out[1]
 
 
-def has_clearance(pose: Pose, depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, gripper: Gripper,
+def has_clearance(c: Candidate, depth_mm: np.ndarray, K: np.ndarray, board_pose: BoardPose, gripper: Gripper,
                   tolerance_mm: float = 0.0) -> bool:
-    """Both fingers can reach ``grasp_depth_mm`` below the part's top without touching anything (give or take
-    ``tolerance_mm`` of depth)."""
-    return all(fingers_clear(pose, depth_mm, K, board_pose, gripper, tolerance_mm))
+    """Both fingers can reach the candidate's ``grasp_depth_mm`` below the part's top without touching anything
+    (give or take ``tolerance_mm`` of depth)."""
+    return all(fingers_clear(c.pose, depth_mm, K, board_pose, gripper, c.grasp_depth_mm, tolerance_mm))
 
 
 def same_part(a: Pose, b: Pose) -> bool:
@@ -255,8 +262,8 @@ def select_picks(candidates: Sequence[Candidate], rules: PickRules, *, depth_mm:
         return Selection(Outcome.BIN_EMPTY, [], {})
     polygon = np.asarray(rules.bin_polygon_mm, float).reshape(-1, 2)
 
-    def clearance(pose: Pose) -> bool:
-        return has_clearance(pose, depth_mm, K, board_pose, rules.gripper, rules.clearance_tolerance_mm)
+    def clearance(c: Candidate) -> bool:
+        return has_clearance(c, depth_mm, K, board_pose, rules.gripper, rules.clearance_tolerance_mm)
 
     rejected: dict[int, Reason] = {}
     ok: list[Candidate] = []

@@ -323,8 +323,8 @@ class Service:
             return State.NO_MARKERS, f"only markers {list(check.agreeing)} agree with the baseline", [], []
         det = result.detections
         robot = self._robot_transform()
-        sel = select_picks(candidates(det, result.poses), self.config.picking, depth_mm=depth, K=K,
-                           board_pose=result.view.pose, avoid=self.avoid,
+        sel = select_picks(candidates(det, result.poses, self.perception.sizes_of(det.class_ids)),
+                           self.config.picking, depth_mm=depth, K=K, board_pose=result.view.pose, avoid=self.avoid,
                            to_base=partial(base_point_mm, robot) if robot is not None else None)
         names = self.detector.card.classes
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from daemon.calibration import RobotTransform
+from daemon.detect.postprocess import Detections
 from daemon.markers import BoardPose
 from daemon.picking import (
     AvoidList,
@@ -15,11 +16,13 @@ from daemon.picking import (
     Gripper,
     Outcome,
     PickRules,
+    candidates,
     finger_footprints_mm,
     inside_distance_mm,
     select_picks,
 )
 from daemon.pose import Pose
+from daemon.pose.sizes import ClassSizes, PartSizes, class_sizes
 from daemon.publish.robot_frame import base_point_mm
 from daemon.reasons import Reason, summarize
 
@@ -32,8 +35,8 @@ SQUARE = ((100.0, 100.0), (450.0, 100.0), (450.0, 450.0), (100.0, 450.0))
 
 
 def cand(i: int, x: float, y: float, h: float, score: float = 0.9, yaw: float = 0.0, low: bool = False,
-         tilt: float = 0.0) -> Candidate:
-    return Candidate(i, score, 1, Pose((x, y, h), yaw, 0.0 if low else 1.0, low, tilt_deg=tilt))
+         tilt: float = 0.0, grasp_depth: float = 7.5) -> Candidate:
+    return Candidate(i, score, 1, Pose((x, y, h), yaw, 0.0 if low else 1.0, low, tilt_deg=tilt), grasp_depth)
 
 
 def select(cands: list[Candidate], depth: np.ndarray = FLOOR, to_base: object = None, **rules: object) -> object:
@@ -100,8 +103,8 @@ def _raise_block(depth: np.ndarray, quad_mm: np.ndarray, top_mm: float) -> np.nd
 
 
 def test_gripper_clearance_reads_the_neighbours_from_depth() -> None:
-    gripper = Gripper(finger_length_mm=20, finger_width_mm=10, opening_mm=45, grasp_depth_mm=10)
-    part = cand(0, 275, 275, 26.0, yaw=0.0)
+    gripper = Gripper(finger_length_mm=20, finger_width_mm=10, opening_mm=45)
+    part = cand(0, 275, 275, 26.0, yaw=0.0, grasp_depth=10)
     fingers = finger_footprints_mm(part.pose, gripper)
     assert fingers.shape == (2, 4, 2)
     np.testing.assert_allclose(fingers[1].mean(axis=0), (275, 275 + 22.5 + 5))
@@ -117,8 +120,8 @@ def test_gripper_clearance_reads_the_neighbours_from_depth() -> None:
 def test_a_clearance_tolerance_lets_depth_just_above_the_fingertips_pass() -> None:
     """Depth 2 mm above the fingertips (26 − 10 = 16 mm) blocks a finger without tolerance, not with 3 mm; 5 mm
     above still does."""
-    gripper = Gripper(finger_length_mm=20, finger_width_mm=10, opening_mm=45, grasp_depth_mm=10)
-    part = cand(0, 275, 275, 26.0)
+    gripper = Gripper(finger_length_mm=20, finger_width_mm=10, opening_mm=45)
+    part = cand(0, 275, 275, 26.0, grasp_depth=10)
     finger = finger_footprints_mm(part.pose, gripper)[1]
     near = _raise_block(FLOOR, finger, top_mm=18.0)
     assert select([part], depth=near, gripper=gripper).rejected == {0: Reason.CLEARANCE}
@@ -135,6 +138,26 @@ def test_default_fingertips_stay_above_the_floor_a_thin_part_lies_on() -> None:
     assert select([part]).order == [0]
     fingers = finger_footprints_mm(part.pose, Gripper())
     assert select([part], depth=_raise_block(FLOOR, fingers[0], top_mm=18.5)).rejected == {0: Reason.CLEARANCE}
+
+
+def _frame(*poses: Pose) -> Detections:
+    """A frame's detections of classes 1, 2, … (the boxes play no part in pick selection)."""
+    return Detections(np.zeros((len(poses), 5)), np.full(len(poses), 0.9), np.arange(1, len(poses) + 1))
+
+
+def test_each_class_is_judged_at_its_own_grasp_depth() -> None:
+    """A pen (15 mm thick: fingertips 7.5 mm below its top) and an M8 bolt (8 mm, from the card: 4 mm), both with
+    their tops 26 mm up and a neighbour 20 mm high where the +y finger must come down. In the one depth image the
+    pen's fingertips (18.5 mm) would hit their neighbour, the bolt's (22 mm) pass over theirs."""
+    poses = (Pose((200.0, 275.0, 26.0), 0.0, 1.0, False), Pose((350.0, 275.0, 26.0), 0.0, 1.0, False))
+    sizes = class_sizes(["pen", "bolt"], {"bolt": PartSizes(part_thickness_mm=8.0)}, {}, ClassSizes(130.0, 15.0, 20.0))
+    cands = candidates(_frame(*poses), poses, [sizes[1], sizes[2]])
+    assert [c.grasp_depth_mm for c in cands] == [7.5, 4.0]
+    depth = FLOOR
+    for p in poses:
+        depth = _raise_block(depth, finger_footprints_mm(p, Gripper())[1], top_mm=20.0)
+    s = select(cands, depth=depth)
+    assert s.order == [1] and s.rejected == {0: Reason.CLEARANCE}
 
 
 @pytest.mark.parametrize("yaw", [0.0, 37.0, 90.0, 151.0])

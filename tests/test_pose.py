@@ -212,7 +212,7 @@ def test_a_part_measured_steeper_than_max_tilt_deg_is_never_offered_unless_its_t
     rules = PickRules(max_tilt_deg=15.0, check_clearance=False)
     for seen, offered, rejected in ((depth, [1], {0: Reason.TOO_STEEP}), (_only_middle(depth, 12.5), [0, 1], {})):
         poses = metric_poses(boxes, H_inv, seen, K, pose, fallback_height_mm=0.0, part_thickness_mm=0.0)
-        picks = select_picks([Candidate(k, 0.9, 1, p) for k, p in enumerate(poses)], rules, depth_mm=seen, K=K,
+        picks = select_picks([Candidate(k, 0.9, 1, p, 7.5) for k, p in enumerate(poses)], rules, depth_mm=seen, K=K,
                              board_pose=pose)
         assert (picks.order, picks.rejected) == (offered, rejected)
     assert _along_yaw(poses[0], 0.0) == 0.0 and poses[0].tilt_low_confidence

@@ -12,11 +12,11 @@ import pytest
 from helpers.env import PROJECT_ROOT
 from helpers.model_copy import config_for, model_with_card
 
-from daemon.config import ConfigError, load_config
+from daemon.config import Config, ConfigError, load_config
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card
 from daemon.markers import BoardPose, roi_homography
-from daemon.perception import Perception
+from daemon.perception import Perception, config_sizes
 from daemon.pose import Pose
 from daemon.pose.metric import metric_poses
 from daemon.pose.sizes import ClassSizes, PartSizes, class_sizes, grasp_point
@@ -55,6 +55,55 @@ def test_each_key_takes_the_configurations_table_else_the_cards_else_pose() -> N
     config = {"battery": PartSizes(part_thickness_mm=14.0), "bolt": PartSizes(part_top_height_mm=12.0)}
     assert class_sizes(["pen", "battery", "bolt"], card, config, base) == {
         1: base, 2: ClassSizes(50.5, 14.0, 20.0, 5.0), 3: ClassSizes(130.0, 15.0, 12.0)}
+
+
+def test_the_grasp_depth_takes_the_classs_table_else_the_cards_else_the_grippers_else_half_the_thickness() -> None:
+    """Per class: the configuration's table, else the card's parts, else ``[picking.gripper] grasp_depth_mm`` when
+    set, else half the class's own thickness (the pen: [pose]'s 15 mm, the bolt: the card's 8 mm)."""
+    card = {"battery": PartSizes(part_thickness_mm=14.5, grasp_depth_mm=6.0),
+            "bar": PartSizes(part_thickness_mm=5.0, grasp_depth_mm=2.0), "bolt": PartSizes(part_thickness_mm=8.0)}
+    config = {"battery": PartSizes(grasp_depth_mm=5.0)}
+
+    def depths(gripper_mm: float | None) -> list[float]:
+        sizes = class_sizes(["pen", "battery", "bar", "bolt"], card, config,
+                            ClassSizes(130.0, 15.0, 20.0, grasp_depth_mm=gripper_mm))
+        return [s.fingertip_depth_mm for s in sizes.values()]
+
+    assert depths(None) == [7.5, 5.0, 2.0, 4.0]
+    assert depths(6.0) == [6.0, 5.0, 2.0, 6.0]
+
+
+def test_the_shipped_model_keeps_its_pens_grasped_7_5_mm_down(tmp_path: Path) -> None:
+    """No grasp depth anywhere: half the default 15 mm thickness, the single number the gripper had before;
+    the pens' own thickness from the configuration changes it, the gripper's number sets it for every class."""
+    card = load_card(card_path(MODEL))
+    assert config_sizes(Config(), card, MODEL)[1].fingertip_depth_mm == 7.5
+    thin = load_config(config_for(tmp_path, MODEL, "[pose.classes.pen]\npart_thickness_mm = 12.0\n"))
+    assert config_sizes(thin, card, MODEL)[1].fingertip_depth_mm == 6.0
+    fixed = load_config(config_for(tmp_path, MODEL, "[picking.gripper]\ngrasp_depth_mm = 5.5\n"))
+    assert config_sizes(fixed, card, MODEL)[1].fingertip_depth_mm == 5.5
+
+
+def test_a_class_grasped_deeper_than_it_is_thick_is_refused_naming_the_key(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """The gripper's 7.5 mm for every class, and a pen the configuration makes 5 mm thick: its fingertips would
+    go 2.5 mm under what it lies on. Refused by the daemon's perception and by ``config check`` (exit 2), naming
+    the key that would fix it."""
+    cfg = config_for(tmp_path, MODEL, "[picking.gripper]\ngrasp_depth_mm = 7.5\n[pose.classes.pen]\n"
+                                      "part_thickness_mm = 5.0\n")
+    with pytest.raises(ModelError, match=r"^pose\.classes\.pen\.grasp_depth_mm in the configuration: class 'pen' "
+                                         r".*7\.5 mm is deeper than the part's thickness \(part_thickness_mm 5\)"):
+        config_sizes(load_config(cfg), load_card(card_path(MODEL)), MODEL)
+    assert cli(["config", "check", str(cfg)]) == 2
+    assert "pose.classes.pen.grasp_depth_mm" in capsys.readouterr().err
+
+
+def test_a_cards_grasp_depth_deeper_than_its_thickness_is_refused_naming_the_file_and_the_key(tmp_path: Path
+                                                                                               ) -> None:
+    card = card_path(model_with_card(tmp_path, parts={"pen": {"part_thickness_mm": 8.0, "grasp_depth_mm": 9.0}}))
+    with pytest.raises(ModelError) as e:
+        load_card(card)
+    assert str(e.value).startswith(f"{card}: parts.pen.grasp_depth_mm: 9 mm is deeper than the part's thickness")
 
 
 def test_each_box_is_measured_with_its_own_thickness_and_floor_height() -> None:
@@ -146,6 +195,9 @@ def test_a_size_table_for_a_class_the_model_does_not_detect_is_refused(tmp_path:
     ("part_length_mm = -1", "pose.classes.pen.part_length_mm", "expected a number >= 0"),
     ("length_mm = 50", "pose.classes.pen.length_mm", "unknown key"),
     ("grasp_offset_mm = 'x'", "pose.classes.pen.grasp_offset_mm", "expected a number"),
+    ("grasp_depth_mm = -1", "pose.classes.pen.grasp_depth_mm", "expected a number >= 0"),
+    ("part_thickness_mm = 8.0\ngrasp_depth_mm = 9.0", "pose.classes.pen.grasp_depth_mm",
+     "9 mm is deeper than the part's thickness (part_thickness_mm 8)"),
 ])
 def test_a_bad_size_table_is_refused_naming_the_file_and_the_key(tmp_path: Path, table: str, key: str,
                                                                  expected: str) -> None:

@@ -71,19 +71,20 @@ def test_real_frame_pens_are_refused_where_a_bin_wall_stands_beside_them(detecto
     offered, for clearance."""
     rec = Recording(real_scene)
     frame = rec.read(0)
-    result = Perception.from_config(Config(), detector=detector, board=rec.info.board).process(
-        frame.color, frame.depth, frame.K, rec.info.camera.dist)
+    perception = Perception.from_config(Config(), detector=detector, board=rec.info.board)
+    result = perception.process(frame.color, frame.depth, frame.K, rec.info.camera.dist)
     assert result.view is not None and result.view.pose is not None and len(result.poses) == 3
     rules = PickRules()
-    sel = select_picks(candidates(result.detections, result.poses), rules, depth_mm=frame.depth, K=frame.K,
-                       board_pose=result.view.pose)
+    cands = candidates(result.detections, result.poses, perception.sizes_of(result.detections.class_ids))
+    assert [c.grasp_depth_mm for c in cands] == [7.5] * 3  # half the default 15 mm thickness, as it always was
+    sel = select_picks(cands, rules, depth_mm=frame.depth, K=frame.K, board_pose=result.view.pose)
     assert sel.order == [] and sel.rejected == dict.fromkeys(range(3), Reason.CLEARANCE)
     free_sides = 0
-    for pose in result.poses:
-        wall = _wall_side(frame.depth, frame.K, result.view.pose, pose)
+    for c in cands:
+        wall = _wall_side(frame.depth, frame.K, result.view.pose, c.pose)
         assert wall is not None
-        clear = fingers_clear(pose, frame.depth, frame.K, result.view.pose, rules.gripper)
-        assert not clear[wall], f"a finger would come down on the wall beside the pen at {pose.position_mm}"
+        clear = fingers_clear(c.pose, frame.depth, frame.K, result.view.pose, rules.gripper, c.grasp_depth_mm)
+        assert not clear[wall], f"a finger would come down on the wall beside the pen at {c.pose.position_mm}"
         free_sides += clear[1 - wall]
     assert free_sides >= 2
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from daemon.config import Config, ConfigError, load_config
 from daemon.detect.model_card import ModelError, card_path, load_card
-from daemon.perception import check_roi_size, check_tuned_classes
+from daemon.perception import check_roi_size, check_tuned_classes, config_sizes
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -41,15 +41,15 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _check_model_card(config: Config) -> None:
-    """``[roi] size_px`` and the classes of ``[pose.tuning]`` and ``[pose.classes]`` against the model card beside
-    ``[detector] model``, where there is one (the daemon refuses a missing model at start; the summary says it is
-    missing)."""
+    """``[roi] size_px``, the classes of ``[pose.tuning]`` and ``[pose.classes]`` and each class's grasp depth
+    against the model card beside ``[detector] model``, where there is one (the daemon refuses a missing model at
+    start; the summary says it is missing)."""
     path = card_path(config.detector.model)
     if config.detector.model.is_file() and path.is_file():
         card = load_card(path)
         check_roi_size(config.roi.size_px, card, config.detector.model)
         check_tuned_classes(config.pose.tuning, card, config.detector.model)
-        check_tuned_classes(config.pose.classes, card, config.detector.model, "pose.classes")
+        config_sizes(config, card, config.detector.model)
 
 
 def summary(config: Config) -> list[str]:

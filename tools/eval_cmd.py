@@ -88,13 +88,15 @@ def _figure(roi: np.ndarray, frame: EvalFrame, label: str, focus: Sequence[int] 
     return img
 
 
-def _picks(result: PerceptionResult, rules: PickRules, operating: float, depth: np.ndarray, K: np.ndarray
-           ) -> list[int]:
+def _picks(result: PerceptionResult, perception: Perception, rules: PickRules, operating: float, depth: np.ndarray,
+           K: np.ndarray) -> list[int]:
     """The detections (indices) the daemon would offer the robot, in pick order: of those it has, the ones above
-    its ``operating`` threshold (above the card's, the evaluation's boxes and poses are the daemon's)."""
+    its ``operating`` threshold (above the card's, the evaluation's boxes and poses are the daemon's), each
+    class's fingers at its own grasp depth (``perception``'s sizes)."""
     if result.view is None or result.view.pose is None:
         return []
-    above = [c for c in candidates(result.detections, result.poses) if c.score > operating]
+    det = result.detections
+    above = [c for c in candidates(det, result.poses, perception.sizes_of(det.class_ids)) if c.score > operating]
     return select_picks(above, rules, depth_mm=depth, K=K, board_pose=result.view.pose).order
 
 
@@ -130,7 +132,7 @@ def _recording_frames(args: argparse.Namespace, rec: Recording, perception: Perc
                        det_tilt_deg=np.array([p.tilt_deg for p in result.poses], float),
                        gt_tilt_deg=np.array([np.nan if o.tilt_deg is None else o.tilt_deg for o in objs], float))
         frames.append(ef)
-        order = _picks(result, rules, operating, f.depth, f.K)
+        order = _picks(result, perception, rules, operating, f.depth, f.K)
         picks.append(frame_picks(ef.det_position_mm[order], ef.det_yaw_deg[order], gt_pos, ef.gt_yaw_deg))
         if plots is not None and n < args.annotate and result.roi is not None:
             cv2.imwrite(str(plots / f"detections_{i:06d}.png"), _figure(result.roi, ef, f"frame {i}"))
