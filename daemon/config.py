@@ -374,9 +374,11 @@ def _convert(tp: Any, value: Any, *, file: str | Path, key: str, base_dir: Path 
         p = Path(value).expanduser()
         return p if p.is_absolute() or base_dir is None else (base_dir / p)
     if origin is tuple:
+        variadic = len(args) == 2 and args[1] is Ellipsis  # tuple[X, ...]: any number of X
         if not isinstance(value, list | tuple):
-            raise ConfigError(file, key, f"expected an array of {len(args)}, got {_kind(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
+            count = "" if variadic else f" of {len(args)}"
+            raise ConfigError(file, key, f"expected an array{count}, got {_kind(value)}")
+        if variadic:
             return tuple(_convert(args[0], v, file=file, key=f"{key}[{i}]", base_dir=base_dir)
                          for i, v in enumerate(value))
         if len(value) != len(args):

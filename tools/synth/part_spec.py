@@ -171,7 +171,12 @@ def parse_part_spec(data: Any, file: str | Path) -> PartSpec:
 
 
 def _check_required(cls: type, table: dict[str, Any], file: str | Path, key: str) -> None:
-    """A key without a default that the table leaves out is refused by name (the loader would not name it)."""
+    """A key without a default that the table leaves out is refused by name (the loader would not name it).
+
+    A table with an unknown key is left to the loader, which names that key: a typo (``colours``) is the likelier
+    cause of a missing one (``colors``)."""
+    if set(table) - {f.name for f in fields(cls)}:
+        return
     for f in fields(cls):
         if f.default is MISSING and f.default_factory is MISSING and f.name not in table:
             raise _renamed(ConfigError(file, f"{key}.{f.name}", "missing"))
