@@ -20,7 +20,7 @@ from tools.synth.groundtruth import pen_rbox, true_roi_homography
 from tools.synth.part_spec import SHAPES, PartSpec, load_part_spec
 from tools.synth.presets import PRESETS
 from tools.synth.render import PEN_ID0, intersect_pen
-from tools.synth.scene import Pen
+from tools.synth.scene import Pen, PenPart, _drop_pen, _HeightField
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ROOT / "config" / "parts"
@@ -139,3 +139,18 @@ def test_the_pens_spec_covers_the_paper_pens() -> None:
     assert whole[0] <= kind.length_mm[0] and kind.length_mm[1] <= whole[1] <= kind.length_mm[1] + 2.0
     assert spec.width_mm == kind.width_mm and spec.thickness_mm == kind.thickness_mm
     assert set(spec.colors) == set(kind.body_colors) and set(spec.cap.colors) == set(kind.cap_colors)
+
+
+def test_what_lies_on_an_l_profile_rests_on_its_legs() -> None:
+    """An angle bar holds up what lies on it with its legs: a plate over the lying leg alone rests on that leg,
+    a wall above the floor, not in the air at the height of the upright leg's edge; a plate across the upright
+    leg rests on its edge."""
+    grey = (0.5, 0.5, 0.5)
+    hf = _HeightField((100.0, 100.0))
+    angle = [PenPart(-30.0, 30.0, 20.0, 10.0, grey, section="l", wall=3.0)]  # lying leg 40 wide; upright at y < -17
+    assert _drop_pen(hf, angle, np.zeros(2), 0.0) == pytest.approx((10.3, 0.0))  # on the floor, 0.3 mm clear
+    plate = [PenPart(-8.0, 8.0, 6.0, 1.0, grey, section="box")]  # 16 × 12 × 2 mm
+    on_leg = _drop_pen(hf, plate, np.array([0.0, 8.0]), 0.0)
+    assert on_leg is not None and on_leg[0] - 1.0 == pytest.approx(3.3 + 0.3, abs=0.2)  # its underside on the leg
+    on_edge = _drop_pen(hf, plate, np.array([0.0, -18.0]), np.pi / 2)
+    assert on_edge is not None and on_edge[0] - 1.0 == pytest.approx(20.3 + 0.3, abs=0.2)

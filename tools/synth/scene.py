@@ -159,6 +159,15 @@ class PenPart:
             return self.b if beyond == 0.0 else float(np.sqrt(max(r * r - beyond * beyond, 0.0)))
         return -self.b + self.wall if self.section == "l" else self.b
 
+    def top_across(self, s: np.ndarray) -> np.ndarray:
+        """Height of the section's top above its axis at ``s`` half widths across (−1..1): what a part dropped on it
+        rests on. Curved across an ellipse or capsule; an L's upright leg at −y, its lying leg a wall high."""
+        if self.round:
+            return self.b * np.sqrt(np.clip(1 - s**2, 0, 1))
+        if self.section == "l":
+            return np.where(s * self.a <= -self.a + self.wall, self.b, -self.b + self.wall)
+        return np.full(np.shape(s), self.b)
+
     def outline(self, n: int) -> list[np.ndarray]:
         """Local points (with ``z``) whose projected hull covers the section's image."""
         if self.section in _ROUND:
@@ -503,7 +512,8 @@ def _drop_pen(hf: _HeightField, parts: list[PenPart], centre_uv: np.ndarray, yaw
     part_of = np.searchsorted([p.x1 for p in parts], t, side="left").clip(0, len(parts) - 1)
     a = np.array([p.a for p in parts])[part_of]
     b = np.array([p.b for p in parts])[part_of]
-    s = np.linspace(-1, 1, 15)
+    # across: 15 samples, or for an L at least two in its upright leg, so that its edge is in the height field
+    s = np.linspace(-1, 1, max([15] + [int(np.ceil(4 * p.a / p.wall)) + 1 for p in parts if p.section == "l"]))
     d = np.array([np.cos(yaw), np.sin(yaw)])
     n = np.array([-d[1], d[0]])
     uv = centre_uv + t[:, None, None] * d + (s[None, :, None] * a[:, None, None]) * n
@@ -523,9 +533,7 @@ def _drop_pen(hf: _HeightField, parts: list[PenPart], centre_uv: np.ndarray, yaw
     if abs(slope) > np.tan(np.deg2rad(22)):
         return None
     centre_h = q0 - slope * t0
-    round_ = np.array([p.round for p in parts])[part_of]
-    across = np.where(round_[:, None], np.sqrt(np.clip(1 - s[None, :] ** 2, 0, 1)), 1.0)
-    top = (centre_h + slope * t)[:, None] + b[:, None] * across
+    top = (centre_h + slope * t)[:, None] + np.stack([p.top_across(s) for p in parts])[part_of]
     if clip is not None:  # the clip raises the top where it lies
         on = ((t >= clip.x0) & (t <= clip.x1))[:, None] & (np.abs(s[None, :] * a[:, None]) <= clip.a)
         top = np.where(on, (centre_h + slope * t)[:, None] + clip.z + clip.b, top)
