@@ -43,15 +43,57 @@ def _frame(specs: list[PartSpec], seed: int, count: int = 4) -> SyntheticFrame:
     return generate_frame(seed, 0, preset, Board())
 
 
+def _labels_against_the_spec(rec: Recording, index: int, spec: PartSpec) -> int:
+    """Check frame ``index``'s labels with what the recording and the spec alone say; returns the labels checked.
+
+    The ROI maps the board plane (``k`` ROI px per mm); a part ``h`` above it, seen from the camera ``D`` above
+    the table, looks ``D / (D − h)`` larger. Its rbox, back in mm at its height, spans the spec's whole length
+    (cap included, shortened by the tilt) and its widest section (a hexagon lying on a face: across corners),
+    plus what of its sides the camera sees from off its axis. ``position_mm`` is where the depth map's surface is,
+    and ``yaw_deg`` is the rbox's angle (the ROI's y runs down the board's +y).
+    """
+    f = rec.read(index)
+    pose = f.extra["synthetic"]["camera_pose"]
+    R, t = np.array(pose["R"]), np.array(pose["t"])
+    C = -R.T @ t  # the camera centre, board mm, z into the table
+    centres = rec.info.board.roi_centres_mm()
+    k = rec.info.roi_size_px / float(np.linalg.norm(centres[1] - centres[0]))
+    across = max(spec.width_mm[1], spec.cap.width_mm[1] if spec.cap else 0.0)
+    across_min = max(spec.width_mm[0], spec.cap.width_mm[0] if spec.cap else 0.0)
+    corners = 2 / np.sqrt(3) if spec.shape == "hex_prism" else 1.0
+    cap = spec.cap.length_mm if spec.cap else (0.0, 0.0)
+    height = max(spec.mean_height_mm * 1.2, across if spec.shape in ("cylinder", "capsule", "hex_prism") else 0.0)
+    checked = 0
+    for o in f.objects:
+        assert o.class_name == spec.cls and 0.0 <= o.visible_fraction <= 1.0 and abs(o.tilt_deg) < 25.0
+        x, y, h = o.position_mm
+        mm = (-C[2] - (h - height / 2)) / -C[2] / k  # ROI px → mm at the part's axis
+        side = height * (np.hypot(x - C[0], y - C[1]) / (-C[2] - h) + np.sin(np.deg2rad(abs(o.tilt_deg))))
+        length, width = o.rbox[2] * mm, o.rbox[3] * mm
+        cos = np.cos(np.deg2rad(o.tilt_deg))
+        assert (spec.length_mm[0] + cap[0]) * cos - 1.0 <= length <= spec.length_mm[1] + cap[1] + side + 1.0, o
+        assert across_min * corners - 1.0 <= width <= across * corners + side + 1.0, o
+        if abs(o.tilt_deg) < 5.0:
+            assert min(abs(o.rbox[4] + o.yaw_deg) % 180, 180 - abs(o.rbox[4] + o.yaw_deg) % 180) < 1.0, o
+        cam = R @ np.array([x, y, -h]) + t
+        u, v = np.rint((f.K @ cam)[:2] / cam[2]).astype(int)
+        z = float(f.depth[v, u]) * rec.info.camera.depth_unit_mm
+        if o.visible_fraction == 1.0 and z > 0:  # the grasp point seen: on the surface the depth map measures
+            seen = R.T @ (np.linalg.inv(f.K) @ np.array([u, v, 1.0]) * z - t)
+            assert abs(-seen[2] - h) < 3.0, (o, -seen[2])
+            checked += 1
+    return checked
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 def test_each_shape_renders_and_the_recording_checks(shape: str, tmp_path: Path) -> None:
     out = tmp_path / "set"
-    spec = _shape_spec(tmp_path, shape)
-    assert cli(["synth", "--out", str(out), "--frames", "1", "--seed", "3", "--quiet", "--part", str(spec)]) == 0
+    path = _shape_spec(tmp_path, shape)
+    assert cli(["synth", "--out", str(out), "--frames", "2", "--seed", "3", "--quiet", "--part", str(path)]) == 0
     assert cli(["dataset", "check", str(out)]) == 0
-    objects = Recording(out).read(0).objects
-    assert objects and {o.class_name for o in objects} == {f"{shape}-part"}
-    assert all(o.tilt_deg is not None for o in objects)
+    rec, spec = Recording(out), load_part_spec(path)
+    assert all(rec.read(i).objects for i in range(2))
+    assert sum(_labels_against_the_spec(rec, i, spec) for i in range(2)) >= 1
 
 
 def test_a_mixed_bin_labels_each_part_with_its_class(tmp_path: Path) -> None:
