@@ -289,8 +289,8 @@ def main(args: argparse.Namespace) -> int:
         first, every = pk["first"], pk["all"]
         print(f"picks (min score {rules.min_score:g}, {rules.order} first): {pk['frames_with_pick']} of {pk['frames']} "
               f"frames; first pick mean {_stat(first['position_error_mm']['mean'])} / max "
-              f"{_stat(first['position_error_mm']['max'])} mm from a pen, {first['over_15_mm']} over 15 mm; all "
-              f"{every['picks']} picks, {every['over_15_mm']} over 15 mm")
+              f"{_stat(first['position_error_mm']['max'])} mm from the nearest part, {first['over_15_mm']} over 15 mm; "
+              f"all {every['picks']} picks, {every['over_15_mm']} over 15 mm")
     unknown = classes[len(detector.card.classes):]
     if len(classes) > 1:
         print("per class: " + "  ".join(f"{c}: AP11 0.5 {b['ap11']['0.5']:.3f} over {b['objects']} objects"

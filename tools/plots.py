@@ -37,6 +37,11 @@ def _nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
     return np.arange(np.ceil(lo / step) * step, hi + step * 1e-6, step)
 
 
+def _tick(v: float) -> str:
+    """A tick's label: short, and never "-0" for a value that is zero but for rounding."""
+    return f"{round(float(v), 9) + 0.0:g}"
+
+
 class _Frame:
     """Maps data coordinates into the plot area."""
 
@@ -58,12 +63,13 @@ def _axes(img: np.ndarray, f: _Frame, title: str, xlabel: str, ylabel: str) -> N
         x = round(float(f.xy(v, f.ylim[0])[0]))
         cv2.line(img, (x, f.top), (x, f.bottom), (225, 225, 225), 1)
         cv2.line(img, (x, f.bottom), (x, f.bottom + 6), (0, 0, 0), 1)
-        _text(img, f"{v:g}", (x, f.bottom + 24), centred=True)
+        _text(img, _tick(v), (x, f.bottom + 24), centred=True)
     for v in _nice_ticks(*f.ylim):
         y = round(float(f.xy(f.xlim[0], v)[1]))
         cv2.line(img, (f.left, y), (f.right, y), (225, 225, 225), 1)
         cv2.line(img, (f.left - 6, y), (f.left, y), (0, 0, 0), 1)
-        _text(img, f"{v:g}", (f.left - 52, y + 5))
+        (tw, _), _ = cv2.getTextSize(_tick(v), _FONT, 0.5, 1)
+        _text(img, _tick(v), (f.left - 10 - tw, y + 5))  # right-aligned, clear of the axis name
     cv2.rectangle(img, (f.left, f.top), (f.right, f.bottom), (0, 0, 0), 1)
     _text(img, xlabel, ((f.left + f.right) // 2, SIZE[1] - 20), 0.6, centred=True)
     label = np.full((30, 200, 3), 255, np.uint8)
