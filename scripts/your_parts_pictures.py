@@ -53,10 +53,10 @@ def generated_scenes(work: Path, out: Path) -> None:
 
 def model_figures(run: Path, plots: Path, model: Path, work: Path, out: Path) -> None:
     """The training run's learning curves, its evaluation's PR curves, and the model's detections on frame 2 of
-    the test set (seed 23000) at its operating threshold: only the boxes the daemon would act on."""
+    the test set (seed 31000) at its operating threshold: only the boxes the daemon would act on."""
     shutil.copyfile(run / "learning_curves.png", out / "aa_learning_curves.png")
     shutil.copyfile(plots / "pr_curves.png", out / "aa_pr_curves.png")
-    binpick("synth", "--out", work / "aa_test", "--frames", 3, "--seed", 23000, "--part", PARTS / "aa-cell.toml",
+    binpick("synth", "--out", work / "aa_test", "--frames", 3, "--seed", 31000, "--part", PARTS / "aa-cell.toml",
             "--quiet")
     binpick("eval", "--dataset", work / "aa_test", "--model", model, "--score-threshold", 0.5,
             "--json", work / "aa_test_eval.json", "--plots", work / "aa_test_plots", "--annotate", 3)
