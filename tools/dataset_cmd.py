@@ -146,13 +146,18 @@ def _run_roi(args: argparse.Namespace) -> int:
     written = len(labelled) - len(unresolved)
     print(f"wrote {written} ROI images ({size}x{size} px, {objects_written} objects) to {args.out}; "
           f"{predicted} with markers predicted from the board pose")
-    if len(rec) > len(labelled):
-        print(f"skipped {len(rec) - len(labelled)} frames without ground truth")
+    return _skipped(args.dir, len(rec), len(labelled), unresolved, written)
+
+
+def _skipped(directory: Path, frames: int, labelled: int, unresolved: list[int], written: int) -> int:
+    """Say which frames a per-frame action skipped (no ground truth, markers unresolved); exit 1 if none was left."""
+    if frames > labelled:
+        print(f"skipped {frames - labelled} frames without ground truth")
     if unresolved:
         shown = ", ".join(f"{i:06d}" for i in unresolved[:10]) + (", ..." if len(unresolved) > 10 else "")
         print(f"skipped {len(unresolved)} frames whose markers could not be resolved: {shown}")
     if not written:
-        print(f"error: {args.dir}: no frame with ground truth and resolvable markers", file=sys.stderr)
+        print(f"error: {directory}: no frame with ground truth and resolvable markers", file=sys.stderr)
         return 1
     return 0
 
@@ -214,12 +219,4 @@ def _run_show(args: argparse.Namespace) -> int:
         cv2.imwrite(str(args.out / f"{i:06d}.png"), img)
     written = len(chosen) - len(unresolved)
     print(f"wrote {written} pictures ({', '.join(names) or 'no objects'}) to {args.out}")
-    if len(rec) > len(labelled):
-        print(f"skipped {len(rec) - len(labelled)} frames without ground truth")
-    if unresolved:
-        shown = ", ".join(f"{i:06d}" for i in unresolved[:10]) + (", ..." if len(unresolved) > 10 else "")
-        print(f"skipped {len(unresolved)} frames whose markers could not be resolved: {shown}")
-    if not written:
-        print(f"error: {args.dir}: no frame with ground truth and resolvable markers", file=sys.stderr)
-        return 1
-    return 0
+    return _skipped(args.dir, len(rec), len(labelled), unresolved, written)
