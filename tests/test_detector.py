@@ -248,6 +248,15 @@ def test_training_lowers_the_loss_and_writes_its_records(tiny: dict[str, Path]) 
 
 
 @pytest.mark.slow
+def test_best_checkpoint_is_the_epoch_of_the_best_all_point_ap(tiny: dict[str, Path]) -> None:
+    history = json.loads((tiny["run"] / "history.json").read_text())
+    assert all(0 <= h[f"val_ap{t}_all_point"] <= 1 for h in history for t in (50, 70))
+    chosen = max(history, key=lambda h: h["val_ap50_all_point"] + h["val_ap70_all_point"])  # the first of ties
+    _, meta = load_checkpoint(tiny["best"])
+    assert meta["epoch"] == chosen["epoch"]
+
+
+@pytest.mark.slow
 def test_exported_models_load_and_match_pytorch(tiny: dict[str, Path]) -> None:
     model, _ = load_checkpoint(tiny["best"])
     roi = np.random.default_rng(0).integers(0, 255, (300, 300, 3), dtype=np.uint8)

@@ -1,6 +1,7 @@
-"""The training loop: Adam with cosine decay, per-epoch validation (loss and AP11), checkpoints, learning curves.
+"""The training loop: Adam with cosine decay, per-epoch validation (loss, AP11, all-point AP), checkpoints, curves.
 
-Checkpoints (``last.pt`` every epoch, ``best.pt`` at the best validation AP) are written atomically and hold
+Checkpoints (``last.pt`` every epoch, ``best.pt`` at the best validation all-point AP at ArIoU 0.5 plus 0.7, which
+unlike AP11 does not stop at 10/11 while a part is never found) are written atomically and hold
 everything needed to resume or export: weights, optimiser, history, classes, priors, and the command line.
 A fine-tune starts from another checkpoint's weights and model (priors, backbone, channels, classes) with a
 schedule of its own.
@@ -22,7 +23,7 @@ from daemon.atomic import write_json_atomic
 from daemon.detect.encoding import VARIANCES
 from daemon.detect.postprocess import postprocess
 from daemon.detect.priors import PriorConfig, make_priors
-from tools.evaluation.ap import EvalFrame, average_precision
+from tools.evaluation.ap import EvalFrame, all_point_ap, average_precision
 from tools.plots import line_plot
 from tools.train.data import MIN_VISIBLE, RoiSample, batches, load_datasets, repeat_real, to_tensor_layout
 from tools.train.loss import box_quality, multibox_loss
@@ -90,6 +91,9 @@ class EpochStats:
     val_loc: float
     val_ap50: float
     val_ap70: float
+    val_ap50_all_point: float | None = None
+    """All-point AP at ArIoU 0.5 (None in the history of a checkpoint written before it was recorded)."""
+    val_ap70_all_point: float | None = None
 
 
 def _seed_all(seed: int) -> np.random.Generator:
@@ -123,8 +127,10 @@ def losses(loc_p: torch.Tensor, conf_p: torch.Tensor, locs: np.ndarray, labels: 
 
 def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray, batch_size: int = 16,
                   score_threshold: float = 0.05, min_visible: float = MIN_VISIBLE, background_below: float = 0.0,
-                  quality_focal: bool = False, bf16: bool = False) -> tuple[float, float, float, float]:
-    """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7) on ROI images, detection only."""
+                  quality_focal: bool = False, bf16: bool = False
+                  ) -> tuple[float, float, float, float, float, float]:
+    """(conf loss, loc loss, AP11 at ArIoU 0.5, at 0.7, all-point AP at 0.5, at 0.7) on ROI images, detection
+    only."""
     model.eval()
     frames: list[EvalFrame] = []
     conf_sum = loc_sum = 0.0
@@ -144,9 +150,8 @@ def evaluate_rois(model: DRBoxNet, samples: list[RoiSample], priors: np.ndarray,
                                         gt_classes=s.classes))
             n += len(imgs)
     model.train()
-    ap50 = average_precision(frames, 0.5).ap
-    ap70 = average_precision(frames, 0.7).ap
-    return conf_sum / max(n, 1), loc_sum / max(n, 1), ap50, ap70
+    at50, at70 = average_precision(frames, 0.5), average_precision(frames, 0.7)
+    return (conf_sum / max(n, 1), loc_sum / max(n, 1), at50.ap, at70.ap, all_point_ap(at50), all_point_ap(at70))
 
 
 def plot_learning_curves(history: list[EpochStats], out_png: Path) -> None:
@@ -242,15 +247,17 @@ def train(cfg: TrainConfig, resume: str | None = None) -> Path:
             sums += (conf_l.item() * len(imgs), loc_l.item() * len(imgs))
             seen += len(imgs)
             bar.set_postfix(conf=f"{sums[0] / seen:.3f}", loc=f"{sums[1] / seen:.3f}")
-        vc, vl, ap50, ap70 = evaluate_rois(model, val_set, priors, min_visible=cfg.min_visible,
-                                           background_below=cfg.background_below, quality_focal=cfg.quality_focal,
-                                           bf16=cfg.bf16)
-        stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70)
+        vc, vl, ap50, ap70, all50, all70 = evaluate_rois(
+            model, val_set, priors, min_visible=cfg.min_visible, background_below=cfg.background_below,
+            quality_focal=cfg.quality_focal, bf16=cfg.bf16)
+        stats = EpochStats(epoch, time.monotonic() - t0, sums[0] / seen, sums[1] / seen, vc, vl, ap50, ap70,
+                           all50, all70)
         history.append(stats)
         print(f"epoch {epoch}: train conf {stats.train_conf:.3f} loc {stats.train_loc:.3f} | val conf {vc:.3f} "
-              f"loc {vl:.3f} AP50 {ap50:.3f} AP70 {ap70:.3f} | {stats.seconds:.0f} s", flush=True)
-        improved = ap50 + ap70 > best_ap
-        best_ap = max(best_ap, ap50 + ap70)
+              f"loc {vl:.3f} AP50 {ap50:.3f} AP70 {ap70:.3f} (all-point {all50:.3f} {all70:.3f}) | "
+              f"{stats.seconds:.0f} s", flush=True)
+        improved = all50 + all70 > best_ap
+        best_ap = max(best_ap, all50 + all70)
         payload = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                    "epoch": epoch, "best_ap": best_ap, "history": [asdict(h) for h in history],
                    "classes": classes, "priors": asdict(cfg.priors), "backbone": cfg.backbone, "width": cfg.width,
