@@ -94,6 +94,8 @@ BAD = [
                  id="typo-of-a-required-key"),
     pytest.param(_edit("colors = [[0.05, 0.05, 0.05], [0.02, 0.30, 0.60]]", 'colors = "black"'), "part.colors",
                  "expected an array, got a string", id="colors-not-an-array"),
+    pytest.param(_edit("length_mm = [49.5, 50.5]", 'length_mm = "50"'), "part.length_mm",
+                 "one number (a fixed size) or a [min, max] array of 2, got a string", id="size-as-a-string"),
     pytest.param(_edit("offset_mm", "ofset_mm"), "part.grasp.ofset_mm", "unknown key", id="typo-in-grasp"),
     pytest.param(_edit("[part.cap]", "[part.head]"), "part.head", "unknown key", id="unknown-table"),
     pytest.param(GOOD.replace("[part]", "[parts]", 1), "parts", "unknown key", id="typo-in-the-part-table"),

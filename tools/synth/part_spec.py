@@ -143,8 +143,12 @@ def _as_ranges(table: Any) -> Any:
 
 
 def _renamed(e: ConfigError) -> ConfigError:
-    """The error with the dataclass field ``cls`` called by its TOML key, ``class``."""
-    return ConfigError(e.file, re.sub(r"\bcls\b", "class", e.key), re.sub(r"\bcls\b", "class", e.message))
+    """The error with the dataclass field ``cls`` called by its TOML key, ``class``, and a size of the wrong type
+    told both forms it may take."""
+    message = re.sub(r"\bcls\b", "class", e.message)
+    if e.key.rsplit(".", 1)[-1] in (*_SIZE_KEYS, "specular") and message.startswith("expected an array of 2"):
+        message = message.replace("an array of 2", "one number (a fixed size) or a [min, max] array of 2", 1)
+    return ConfigError(e.file, re.sub(r"\bcls\b", "class", e.key), message)
 
 
 def parse_part_spec(data: Any, file: str | Path) -> PartSpec:
