@@ -11,17 +11,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
 from daemon.atomic import write_json_atomic
-from daemon.config import ConfigError
 from daemon.detect.cpu import this_cpu
-from daemon.detect.model_card import ModelError
 from daemon.perception import STAGES, Perception
-from daemon.recording import Recording, RecordingError
+from daemon.recording import Recording
 from daemon.stage_timer import StageTimer, StageTimes
 from tools import pipeline_args
 from tools.cli import int_at_least
@@ -54,12 +51,8 @@ def main(args: argparse.Namespace) -> int:
         baseline = None if args.baseline is None else Perception.from_config(
             dataclasses.replace(config, detector=dataclasses.replace(config.detector, model=args.baseline)),
             board=rec.info.board)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (RecordingError, ModelError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    except pipeline_args.STARTUP_ERRORS as e:
+        return pipeline_args.startup_failure(e)
     detector = perception.detector
     frames = [rec.read(i) for i in tqdm(rec.indices[: args.frames], desc="load", unit="frame", disable=None)]
     dist = rec.info.camera.dist

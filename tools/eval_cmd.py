@@ -20,7 +20,6 @@ import numpy as np
 from tqdm import tqdm
 
 from daemon.annotate import GREEN, RED, WHITE, YELLOW, draw_rboxes, put_label, scale_rboxes
-from daemon.config import ConfigError
 from daemon.detect.detector import Detector
 from daemon.detect.model_card import ModelError, card_path, load_card, write_card
 from daemon.markers import MarkerDetector, locate_roi, warp_roi
@@ -217,12 +216,8 @@ def main(args: argparse.Namespace) -> int:
         is_recording = (Path(args.dataset) / "recording.json").is_file()
         rec = Recording(args.dataset) if is_recording else None
         perception = Perception.from_config(config, board=rec.info.board if rec else None)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (ModelError, RecordingError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    except pipeline_args.STARTUP_ERRORS as e:
+        return pipeline_args.startup_failure(e)
     detector = perception.detector
     if Path(args.json).resolve() == card_path(detector.model_path).resolve():
         print(f"error: --json {args.json} would overwrite the model's card; choose another file", file=sys.stderr)

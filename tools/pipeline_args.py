@@ -8,13 +8,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from daemon.config import Config, ConfigError, DetectorConfig, RoiConfig, from_mapping, load_config
-from daemon.detect.model_card import card_path, load_card
+from daemon.detect.model_card import ModelError, card_path, load_card
+from daemon.recording import RecordingError
 
 DEFAULT_MODEL = Path("models/binpick-pens.int8.onnx")
+STARTUP_ERRORS = (ConfigError, ModelError, RecordingError)
+"""What opening the pipeline on a recording can raise (:func:`startup_failure` says it)."""
 
 
 def detector_setting(key: str) -> Callable[[str], float]:
@@ -75,3 +79,10 @@ def with_options(config: Config, args: argparse.Namespace) -> Config:
                             second_stage=d.second_stage and not args.no_second_stage,
                             **{k: v for k, v in thresholds.items() if v is not None})
     return dataclasses.replace(config, detector=d)
+
+
+def startup_failure(e: Exception) -> int:
+    """Print a start-up error; the exit status: 2 for a bad configuration, 1 for a model or recording that
+    cannot be used."""
+    print(f"error: {e}", file=sys.stderr)
+    return 2 if isinstance(e, ConfigError) else 1

@@ -11,10 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from daemon.config import ConfigError
-from daemon.detect.model_card import ModelError
 from daemon.perception import Perception
-from daemon.recording import Recording, RecordingError
+from daemon.recording import Recording
 from daemon.signals import Signals
 from tools import pipeline_args
 from tools.cli import int_at_least
@@ -48,12 +46,8 @@ def main(args: argparse.Namespace) -> int:
         recording = Recording(args.dir)
         config = pipeline_args.with_options(pipeline_args.configured(args), args)
         perception = Perception.from_config(config, board=recording.info.board)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (ModelError, RecordingError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    except pipeline_args.STARTUP_ERRORS as e:
+        return pipeline_args.startup_failure(e)
     if recording.info.roi_size_px != perception.size:
         print(f"error: {args.dir}: roi.size_px is {recording.info.roi_size_px}, but the model takes "
               f"{perception.size} px ROI images", file=sys.stderr)
